@@ -1,0 +1,113 @@
+"""Batch generator: all conditions stepped together as arrays, one Parquet file per condition.
+
+Same model code as the real-time publisher (plant_sim.plant.Plant); for the same seed a condition's
+samples do not depend on the block size or on which other conditions run beside it.
+"""
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from plant_sim.plant import MODES, Condition, Plant
+from plant_sim.truth import category, label_states
+
+SIGNAL_COLUMNS = ("seq", "t_sim", "i_a", "i_b", "i_c", "speed_rpm", "mode")
+TRUTH_COLUMNS = ("lam", "h_over_R", "beta_T", "beta_Q", "Q_m", "Q_p", "T_p", "Q_c", "shaft_rpm", "u",
+                 "zeta_p", "heave", "pitch", "P_m", "level", "state")
+
+
+def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, block=None, progress=False):
+    """Run the plant for `duration` s and return one dict of columns per condition (numpy arrays)."""
+    plant = Plant(params, conditions, sea, seed, rate)
+    total = int(round(duration * rate))
+    block = block or int(rate)
+    parts = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=total / rate, unit="sim-s", desc=f"{sea} x{len(conditions)}", leave=False)
+    done = 0
+    while done < total:
+        m = min(block, total - done)
+        parts.append(plant.step(m))
+        done += m
+        if bar is not None:
+            bar.update(m / rate)
+    if bar is not None:
+        bar.close()
+    out = []
+    for c in range(len(conditions)):
+        cat = lambda k: np.concatenate([p[k][c] for p in parts])  # noqa: E731
+        i_abc = cat("i_abc")
+        cols = {"seq": cat("seq").astype(np.int64), "t_sim": cat("t_sim"), "i_a": i_abc[:, 0], "i_b": i_abc[:, 1],
+                "i_c": i_abc[:, 2], "speed_rpm": cat("speed_rpm"),
+                "mode": np.array(MODES, dtype=object)[cat("mode")]}
+        for k in TRUTH_COLUMNS[:-1]:
+            cols[k] = cat(k).astype(np.int8 if k == "level" else np.float32)
+        cols["state"] = label_states(cols["level"])
+        out.append(cols)
+    return out
+
+
+def state_shares(state) -> dict:
+    return {str(s): float(np.mean(state == s)) for s in (1, 2, 3, 4)}
+
+
+def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1000.0, sea="regular", seed=0,
+                  progress=True) -> dict:
+    """Simulate and write <out_dir>/cond_XX_<sea>.parquet plus manifest.json; returns the manifest."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from propvent import config
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    runs = simulate(params, conditions, duration, rate, sea, seed, progress=progress)
+    sim_wall = time.perf_counter() - t0
+    entries = []
+    for c, cols in zip(conditions, runs):
+        name = f"cond_{c.no:02d}_{sea}.parquet" if c.no else f"cond_w{c.wind:g}_T{c.period:g}_H{c.hs:g}_{sea}.parquet"
+        table = pa.table({k: (pa.array(v.tolist()) if v.dtype == object else v) for k, v in cols.items()})
+        meta = {"condition": json.dumps(c.__dict__), "sea": sea, "seed": str(seed), "rate": str(rate)}
+        pq.write_table(table.replace_schema_metadata(meta), out / name, compression="zstd")
+        entries.append({"file": name, **c.__dict__, "category": category(cols["level"]),
+                        "state_share": state_shares(cols["state"]), "samples": len(cols["seq"])})
+    manifest = {
+        "kind": "propvent-dataset", "sea": sea, "seed": seed, "rate": rate, "duration": duration,
+        "config_hash": config.digest(params), "plant_params": params,
+        "versions": _versions(), "simulate_wall_s": round(sim_wall, 2),
+        "realtime_factor": round(duration * len(conditions) / sim_wall, 1), "conditions": entries,
+    }
+    path = out / "manifest.json"
+    existing = json.loads(path.read_text()) if path.exists() else {}
+    runs_by_sea = existing.get("runs", {}) if existing.get("kind") == "propvent-dataset-dir" else {}
+    runs_by_sea[sea] = manifest
+    path.write_text(json.dumps({"kind": "propvent-dataset-dir", "runs": runs_by_sea}, indent=1))
+    return manifest
+
+
+def read_condition(path) -> dict:
+    """Read one condition's Parquet file back into numpy columns (clear error if missing)."""
+    import pyarrow.parquet as pq
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset file {path} not found: generate it with `propvent dataset --out {path.parent}`")
+    t = pq.read_table(path)
+    return {k: t[k].to_numpy(zero_copy_only=False) for k in t.column_names}
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+    v = {"python": platform.python_version()}
+    for p in ("propvent", "numpy", "scipy", "xgboost", "pyarrow"):
+        try:
+            v[p] = md.version(p)
+        except md.PackageNotFoundError:
+            pass
+    return v

@@ -1,0 +1,109 @@
+"""Plant physics, determinism, categories and the batch generator (issue 2)."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_propvent
+from plant_sim import physics as ph
+from plant_sim.dataset import SIGNAL_COLUMNS, TRUTH_COLUMNS, read_condition, simulate
+from plant_sim.plant import Condition, Plant
+from plant_sim.truth import category
+from propvent import config
+
+P = config.plant_params()
+
+
+def test_loss_factors_match_reference_values():
+    # REFERENCE.md section 1: 0.325 at h/R = 0, 0.633 at 0.5, 0.893 at 1.0; 0 below -0.48, 1 above 1.3
+    np.testing.assert_allclose(ph.thrust_loss_factor(np.array([0.0, 0.5, 1.0])), [0.325, 0.633, 0.893], atol=1e-3)
+    assert ph.thrust_loss_factor(-0.6) == 0.0 and ph.thrust_loss_factor(1.5) == 1.0
+    assert ph.torque_loss_factor(0.5) == pytest.approx(0.5**0.85)
+
+
+def test_open_water_fit_reproduces_the_b_series_table():
+    KT = ph.fit_open_water(P["propeller"]["J_table"], P["propeller"]["KT_table"])
+    np.testing.assert_allclose(ph.open_water_coefficient(KT, np.array(P["propeller"]["J_table"])),
+                               P["propeller"]["KT_table"], atol=2e-3)
+
+
+def calm_plant():
+    return Plant(P, [Condition(0, wind=0.0, period=10.0, hs=1e-4)], "regular", seed=3)
+
+
+def test_calm_water_steady_state_sits_on_the_propeller_curve():
+    pl = calm_plant()
+    out = pl.step(3000)
+    n = out["omega"][0] / (2 * np.pi)
+    assert np.ptp(n) < 1e-3 * n.mean()                       # speed holds
+    assert abs(out["u"][0, -1] - 6 * 0.514444) < 1e-3           # 6 kn holds
+    Va = out["u"][0] * (1 - P["ship"]["wake_fraction"])
+    J = Va / (n * P["propeller"]["D"])
+    KQ = ph.open_water_coefficient(pl.KQ, J)
+    Qcurve = KQ * P["environment"]["rho_w"] * n**2 * P["propeller"]["D"] ** 5
+    np.testing.assert_allclose(out["Q_p"][0], Qcurve, rtol=P["propeller"]["blade_ripple"] * 1.01)
+    assert np.all(out["level"] == 0)
+
+
+def test_shaft_torque_balance_closes():
+    pl = Plant(P, config.parse_conditions("4"), "regular", seed=1)
+    out = pl.step(5000)
+    w, Qm, Qp = out["omega"][0], out["Q_m"][0], out["Q_p"][0]
+    # explicit Euler of eq. (2): Is (w[k] - w[k-1]) / dt = Qm[k] - Qp[k] - kw w[k-1]
+    lhs = P["shaft"]["Is"] * np.diff(w) / pl.dt
+    rhs = Qm[1:] - Qp[1:] - P["shaft"]["k_omega"] * w[:-1]
+    np.testing.assert_allclose(lhs, rhs, atol=1e-6 * np.abs(Qm).max())
+
+
+def test_same_seed_same_samples_in_batch_and_realtime_blocks():
+    conds = config.parse_conditions("3,4,13")
+    batch = simulate(P, conds, 2.0, seed=7, block=1000)[1]
+    rt = Plant(P, [conds[1]], "regular", seed=7)
+    blocks = [rt.step(1) for _ in range(300)] + [rt.step(17) for _ in range(100)]
+    for k, rtol in (("speed_rpm", 1e-9), ("beta_T", 1e-6), ("Q_m", 1e-6)):  # truth columns are stored float32
+        got = np.concatenate([b[k][0] for b in blocks])
+        np.testing.assert_allclose(got, batch[k][:len(got)], rtol=rtol, atol=1e-9)
+    got = np.concatenate([b["i_abc"][0] for b in blocks])
+    np.testing.assert_allclose(got[:, 0], batch["i_a"][:len(got)], rtol=1e-9, atol=1e-6)
+    other = simulate(P, [conds[1]], 2.0, seed=8)[0]
+    assert not np.allclose(other["speed_rpm"], batch["speed_rpm"])
+
+
+@pytest.mark.parametrize("sea", ["regular", "irregular"])
+def test_deterministic_by_seed(sea):
+    a = simulate(P, config.parse_conditions("20"), 1.0, sea=sea, seed=5)[0]
+    b = simulate(P, config.parse_conditions("20"), 1.0, sea=sea, seed=5)[0]
+    for k in ("i_a", "speed_rpm", "h_over_R"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_all_three_categories_occur_in_regular_seas():
+    runs = simulate(P, config.conditions(), 40.0, rate=100.0, sea="regular", seed=0)
+    cats = {c.no: category(r["level"]) for c, r in zip(config.conditions(), runs)}
+    assert set(cats.values()) == {1, 2, 3}, cats
+
+
+def test_switch_to_adverse_limits_the_power_swing():
+    conds = config.parse_conditions("4")
+    normal = simulate(P, conds, 40.0, seed=0)[0]
+    pl = Plant(P, conds, "regular", seed=0)
+    pl.set_mode("adverse")
+    adverse = np.concatenate([pl.step(1000)["P_m"][0] for _ in range(40)])
+    assert adverse[5000:].std() < 0.7 * normal["P_m"][5000:].std()
+
+
+def test_dataset_command_writes_parquet_and_manifest(tmp_path):
+    r = run_propvent("dataset", "--conditions", "4,13", "--duration", "3", "--out", str(tmp_path))
+    assert "category" in r.stdout
+    cols = read_condition(tmp_path / "cond_04_regular.parquet")
+    for k in SIGNAL_COLUMNS + TRUTH_COLUMNS:
+        assert k in cols, k
+    assert len(cols["seq"]) == 3000 and set(np.unique(cols["state"])) <= {1, 2, 3, 4}
+    man = json.loads((tmp_path / "manifest.json").read_text())["runs"]["regular"]
+    assert [e["no"] for e in man["conditions"]] == [4, 13] and man["config_hash"]
+    assert "numpy" in man["versions"]
+
+
+def test_missing_dataset_file_names_the_fix(tmp_path):
+    with pytest.raises(FileNotFoundError, match="propvent dataset"):
+        read_condition(tmp_path / "nope.parquet")

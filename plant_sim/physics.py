@@ -141,6 +141,23 @@ def thrust_loss_factor(h_over_R):
     return np.where(x <= -0.48, 0.0, np.where(x >= 1.3, 1.0, np.clip(mid, 0.0, 1.0)))
 
 
+def ventilated_fraction_step(v, h_over_R, h_on, h_off, tau_on, tau_off, dt):
+    """Ventilated branch (an extension beyond eq. 9, after Califano & Steen 2011 and Kozlowska et al.
+    2020): once the blade tips come within h_on of the surface, air is drawn down and the ventilated
+    fraction v [-] grows toward 1 with time constant tau_on; it washes out with tau_off only after
+    the propeller is back below h_off (hysteresis); in between it holds. Exact for constant h over dt."""
+    grow = h_over_R < h_on
+    wash = h_over_R > h_off
+    return np.where(grow, 1.0 - (1.0 - v) * np.exp(-dt / tau_on), np.where(wash, v * np.exp(-dt / tau_off), v))
+
+
+def ventilated_thrust_factor(beta_emergence, v, beta_V):
+    """beta_T = beta_E (1 - v (1 - beta_V)): the emergence loss of eq. (9) times the loss of the
+    ventilated blade fraction v, whose thrust ratio is beta_V (fully ventilated lift pi/2 alpha vs
+    wetted 2 pi alpha near the surface, Minsaas et al. 1983: ~0.25) [-]."""
+    return beta_emergence * (1.0 - v * (1.0 - beta_V))
+
+
 def torque_loss_factor(beta_T, m=0.85):
     """Eq. (10): beta_Q = beta_T^m, m = 0.85 in the paper [-]."""
     return np.power(beta_T, m)

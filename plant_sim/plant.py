@@ -122,6 +122,7 @@ class Plant:
         self.target = np.zeros(self.n)    # commanded mode: 0 normal, 1 adverse
         self.P_ref = self.Q_m * self.omega
         self.theta = np.zeros(self.n)     # shaft angle [rad]
+        self.v = np.zeros(self.n)         # ventilated blade fraction [-] (physics.ventilated_fraction_step)
 
     # --- commands -------------------------------------------------------------------------
     def set_mode(self, mode: str, which: int | slice = slice(None)):
@@ -162,8 +163,12 @@ class Plant:
         exo = self._exogenous(t)
         R = prop["D"] / 2
         h_over_R = exo["h"] / R
-        beta_T = ph.thrust_loss_factor(h_over_R)
-        beta_Q = ph.torque_loss_factor(beta_T)
+        beta_E = ph.thrust_loss_factor(h_over_R)                     # eq. (9), emergence
+        ventilated = ven["model"] == "ventilated"
+        v_on, v_off, tau_on, tau_off, beta_V = (ven[k] for k in ("inception_h_over_R", "washout_h_over_R",
+                                                                  "tau_on", "tau_off", "beta_V"))
+        beta_T, beta_Q = np.empty((n_c, m)), np.empty((n_c, m))
+        v_frac = self.v
 
         rho, D, Is, kw, Tm = env["rho_w"], prop["D"], shaft["Is"], shaft["k_omega"], motor["Tm"]
         Qlim = motor["torque_limit"] * self.Q_rated
@@ -183,6 +188,12 @@ class Plant:
         # eq. (4)'s q w coupling is dropped: with linear heave/pitch its mean is a spurious surge force
         va_wave, X_W = exo["va_wave"], exo["X_W"]
         for j in range(m):
+            if ventilated:
+                v_frac = ph.ventilated_fraction_step(v_frac, h_over_R[:, j], v_on, v_off, tau_on, tau_off, dt)
+                beta_T[:, j] = ph.ventilated_thrust_factor(beta_E[:, j], v_frac, beta_V)
+            else:
+                beta_T[:, j] = beta_E[:, j]
+            beta_Q[:, j] = ph.torque_loss_factor(beta_T[:, j])               # eq. (10)
             n = omega / (2 * np.pi)
             Va = u * (1 - wp) + va_wave[:, j]
             J = Va / (np.maximum(np.abs(n), 1e-3) * D)
@@ -211,6 +222,7 @@ class Plant:
             out["Q_m"][:, j], out["Q_p"][:, j], out["T_p"][:, j] = Qm, Qp, Tp
             out["omega"][:, j], out["u"][:, j], out["lam"][:, j], out["theta"][:, j], out["Q_c"][:, j] = omega, u, lam, theta, Qc
         self.u, self.omega, self.Q_m, self.integ, self.lam, self.P_ref, self.theta = u, omega, Qm, integ, lam, P_ref, theta
+        self.v = v_frac
         self.i += m
 
         # measurements: three phase currents (PMSM, eq. in physics.phase_currents) and speed, with sensor errors

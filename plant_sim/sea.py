@@ -45,9 +45,8 @@ class WaveComponents:
     Hs: float
 
 
-def regular_components(hs, period, height_factor=2.0):
-    """One regular wave of the condition's period and height H = height_factor * Hs (configs/plant.toml:
-    the storm's maximum wave, since a wave of height Hs never ventilates this propeller)."""
+def regular_components(hs, period, height_factor=1.0):
+    """One regular wave of the condition's period and height H = height_factor * Hs (configs/plant.toml)."""
     return WaveComponents(np.array([height_factor * hs / 2.0]), np.array([2.0 * np.pi / period]), np.array([0.0]), hs)
 
 

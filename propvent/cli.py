@@ -56,7 +56,7 @@ def cmd_bench_plant(a):
     return main(a)
 
 
-def build_parser():
+def build_parser(argv=None):
     rt = _runtime()
     ap = argparse.ArgumentParser(prog="propvent", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -86,18 +86,30 @@ def build_parser():
     _sea(p)
     p.set_defaults(func=cmd_bench_plant)
 
-    for name, module in EXTRA.items():
-        mod = __import__(module, fromlist=["add_parser"])
-        mod.add_parser(sub, rt)
+    # subcommands defined next to their code; a module is imported only when one of its commands runs
+    wanted = {EXTRA[c][0] for c in (argv or []) if c in EXTRA}
+    done = set()
+    for name, (module, help_) in EXTRA.items():
+        if module in wanted:
+            if module not in done:
+                __import__(module, fromlist=["add_parser"]).add_parser(sub, rt)
+                done.add(module)
+        else:
+            sub.add_parser(name, help=help_, add_help=False)
     return ap
 
 
-# subcommands defined next to their code: module must provide add_parser(subparsers, runtime_config)
-EXTRA: dict[str, str] = {}
+# command -> (module providing add_parser(subparsers, runtime_config), one-line help)
+EXTRA: dict[str, tuple[str, str]] = {
+    "tune": ("training.tune", "POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)"),
+    "train": ("training.tune", "fit and save a model with its manifest"),
+    "review": ("monitor.recording", "open a Rerun recording, or --summary to print what it holds"),
+}
 
 
 def main(argv=None):
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args) or 0
     except (FileNotFoundError, ValueError) as e:

@@ -1,0 +1,116 @@
+"""Per-call cost of one-row classification: XGBoost inplace_predict vs the ONNX path.
+
+    python -m monitor.bench_classifier [--calls 5000] [--depth 4] [--rounds 50 200] [--cpu 1]
+
+Trains synthetic multi:softprob models (4 features, 4 classes, nthread=1) and times single-row
+calls with time.perf_counter_ns, GC disabled during each loop. Rows cycle through 1000 different
+inputs. Timing noise on the 2-vCPU VM is large: compare medians and p90 within one run.
+
+Rows:
+  xgb inplace_predict   Booster.inplace_predict(row.reshape(1, -1)), nthread=1 (the raw baseline)
+  Classifier[xgboost]   the fallback backend through the Classifier API
+  ort session.run       onnxruntime InferenceSession.run with a feed dict (for reference)
+  Classifier[onnx]      the default backend: pre-bound io_binding, what the monitor pays
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import os
+import time
+
+import numpy as np
+import xgboost as xgb
+
+from monitor.classifier import Classifier
+
+N_FEATURES, N_CLASSES = 4, 4
+
+
+def _data(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, N_FEATURES)).astype(np.float32)
+    score = X[:, 0] + 0.6 * X[:, 1] * X[:, 2] + 0.4 * X[:, 3] + 0.3 * rng.normal(size=n)
+    return X, np.digitize(score, [-1.0, 0.0, 1.0])
+
+
+def train(rounds: int, depth: int) -> xgb.Booster:
+    X, y = _data(4000)
+    params = {"objective": "multi:softprob", "num_class": N_CLASSES, "max_depth": depth,
+              "eta": 0.1, "nthread": 1, "seed": 0}
+    return xgb.train(params, xgb.DMatrix(X, y), rounds)
+
+
+def time_calls(fn, rows: np.ndarray, calls: int, warmup: int = 300) -> tuple[float, float]:
+    """(median, p90) microseconds per fn(row) call."""
+    n = len(rows)
+    for i in range(warmup):
+        fn(rows[i % n])
+    ts = np.empty(calls, np.int64)
+    clock = time.perf_counter_ns
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for i in range(calls):
+            r = rows[i % n]
+            t0 = clock()
+            fn(r)
+            ts[i] = clock() - t0
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    us = ts / 1e3
+    return float(np.median(us)), float(np.percentile(us, 90))
+
+
+def bench(rounds: int, depth: int, calls: int) -> list[tuple[str, float, float]]:
+    booster = train(rounds, depth)
+    booster.set_param({"nthread": 1})
+    rows = list(_data(1000, seed=1)[0])
+
+    onnx_clf = Classifier(booster, backend="onnx")
+    xgb_clf = Classifier(booster, backend="xgboost")
+    runner = onnx_clf._onnx
+    sess, in_name, prob_name = runner.session, runner.input_name, runner.prob_name
+    buf = np.zeros((1, N_FEATURES), np.float32)
+
+    def ort_run(r):
+        buf[0] = r
+        return sess.run([prob_name], {in_name: buf})[0][0]
+
+    out = []
+    out.append(("xgb inplace_predict", *time_calls(lambda r: booster.inplace_predict(r.reshape(1, -1)),
+                                                   rows, max(calls // 3, 500))))
+    out.append(("Classifier[xgboost]", *time_calls(xgb_clf.predict_proba, rows, max(calls // 3, 500))))
+    out.append(("ort session.run", *time_calls(ort_run, rows, calls)))
+    out.append(("Classifier[onnx]", *time_calls(onnx_clf.predict_proba, rows, calls)))
+
+    X = np.stack(rows)
+    err = float(np.max(np.abs(onnx_clf.predict_proba(X) - booster.inplace_predict(X))))
+    out.append((f"(onnx max |dp| on 1000 rows = {err:.2g})", float("nan"), float("nan")))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--calls", type=int, default=5000, help="timed calls per ONNX row")
+    ap.add_argument("--depth", type=int, default=4, help="max_depth of the trees")
+    ap.add_argument("--rounds", type=int, nargs="+", default=[50, 200])
+    ap.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
+    args = ap.parse_args(argv)
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})   # before xgboost/onnxruntime start threads
+
+    print(f"single-row predict_proba, {N_FEATURES} features, {N_CLASSES} classes, "
+          f"max_depth {args.depth}, per-call microseconds")
+    print(f"{'rounds':>6} {'trees':>5}  {'path':<24} {'median':>8} {'p90':>8}")
+    for rounds in args.rounds:
+        for name, med, p90 in bench(rounds, args.depth, args.calls):
+            if np.isnan(med):
+                print(f"{'':>6} {'':>5}  {name}")
+            else:
+                print(f"{rounds:>6} {rounds * N_CLASSES:>5}  {name:<24} {med:8.1f} {p90:8.1f}")
+
+
+if __name__ == "__main__":
+    main()

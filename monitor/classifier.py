@@ -1,0 +1,266 @@
+"""Per-sample ventilation-state classifier for the real-time monitor.
+
+The model is an XGBoost Booster (objective ``multi:softprob``, classes = ventilation states
+1..K encoded 0..K-1, K = 4 in propvent) saved as ``models/<name>.ubj``. The monitor calls
+:meth:`Classifier.predict_proba` once per sample at 1 kHz, so a single-row call must cost well
+under 50 us. XGBoost's own ``inplace_predict`` has ~90 us of fixed per-call set-up plus ~0.4 us per
+tree (~150 us at 50 rounds x 4 classes, 350-550 us at 200 x 4 here), so the default backend is the
+same trees converted to ONNX (onnxmltools) and run by onnxruntime on one thread through a
+pre-bound I/O binding: ~10-15 us at 50 x 4 and ~35-40 us at 200 x 4 on this 2-vCPU VM
+(``python -m monitor.bench_classifier``).
+
+Exactness. XGBoost stores split thresholds and leaf values as float32 and compares float32
+features (``x < threshold`` goes left, NaN follows the learned default direction); the ONNX
+``TreeEnsembleClassifier`` does the same (BRANCH_LT, float32 inputs, missing_value_tracks_true),
+so paths are identical and probabilities differ only by float rounding in the sums and the
+softmax (~5e-7 measured). Inputs are cast to float32 on the way in (XGBoost does the same cast
+internally, so float64 callers see the same answers from both backends). Every ONNX conversion
+is checked against ``inplace_predict`` at load time on probe rows placed exactly on, just below
+and between the model's split thresholds (plus NaNs); a disagreement above ``VERIFY_ATOL``
+makes ``backend="onnx"`` raise and ``backend="auto"`` fall back to XGBoost with a warning.
+
+Converter pitfalls handled here (onnxmltools 1.16, XGBoost 3.x):
+- XGBoost >= 3.1 saves ``base_score`` as a vector string, one intercept per class
+  (``'[-3.5E-1,3.1E-1,...]'``). onnxmltools < 1.16 either failed on it or (in some releases) kept
+  only the first element, silently shifting every class margin; 1.16 handles it. The load-time
+  check catches a regression.
+- Boosters with feature names that are not ``f0, f1, ...`` fail to convert ("Unable to interpret
+  'w'"); the conversion runs on a copy with the names cleared (the ONNX input is positional).
+- ``booster="dart"`` models fail to convert (KeyError 'gbtree_model_param'); "auto" falls back.
+- All trees are used, as in ``Booster.inplace_predict``: an early-stopped model must be sliced
+  (``booster[: booster.best_iteration + 1]``) before it is saved if only the best rounds are
+  wanted.
+
+An instance is not thread-safe: the single-row path reuses one input and one output buffer.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import xgboost as xgb
+
+from propvent.config import ROOT
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "onnx", "xgboost")
+MODELS_DIR = Path(os.environ.get("PROPVENT_MODELS", ROOT / "models"))
+VERIFY_ATOL = 1e-5          # max |p_onnx - p_xgboost| accepted at load time
+_N_PROBE = 512              # probe rows for the load-time check
+
+
+class ConversionError(RuntimeError):
+    """The Booster could not be converted to an ONNX model that reproduces it exactly."""
+
+
+def resolve_model_path(name_or_path: str | os.PathLike) -> Path:
+    """A path to an existing file, or a bare name looked up as ``MODELS_DIR/<name>.ubj``."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    if p.suffix == "" and len(p.parts) == 1:
+        cand = MODELS_DIR / f"{p.name}.ubj"
+        if cand.is_file():
+            return cand
+        raise FileNotFoundError(f"model {name_or_path!r} not found: expected {cand} "
+                                f"(train one into models/ or pass a path to a .ubj file)")
+    raise FileNotFoundError(f"model file {p} not found")
+
+
+def _load_booster(booster_or_path) -> tuple[xgb.Booster, str]:
+    if isinstance(booster_or_path, xgb.Booster):
+        return booster_or_path, "<Booster>"
+    path = resolve_model_path(booster_or_path)
+    booster = xgb.Booster()
+    booster.load_model(path)
+    return booster, str(path)
+
+
+def _model_info(booster: xgb.Booster) -> tuple[int, int]:
+    """(n_features, n_classes); raises ValueError unless the objective is multi:softprob."""
+    cfg = json.loads(booster.save_config())
+    learner = cfg["learner"]
+    objective = learner["objective"]["name"]
+    if objective != "multi:softprob":
+        raise ValueError(f"Classifier needs a multi:softprob model, got objective {objective!r}")
+    n_classes = int(learner["learner_model_param"]["num_class"])
+    n_features = int(booster.num_features())
+    if n_classes < 2 or n_features < 1:
+        raise ValueError(f"unexpected model shape: num_class={n_classes}, num_feature={n_features}")
+    return n_features, n_classes
+
+
+def booster_to_onnx(booster: xgb.Booster, n_features: int):
+    """Convert with onnxmltools (float32 input 'input' of shape [None, n_features])."""
+    import onnxmltools
+    from onnxmltools.convert.common.data_types import FloatTensorType
+
+    if booster.feature_names is not None:
+        # onnxmltools only understands the default f0, f1, ... names; the input is positional.
+        booster = booster.copy()
+        booster.feature_names = None
+        booster.feature_types = None
+    return onnxmltools.convert_xgboost(
+        booster, initial_types=[("input", FloatTensorType([None, n_features]))])
+
+
+def _probe_rows(onnx_model, n_features: int, n: int = _N_PROBE, seed: int = 0) -> np.ndarray:
+    """float32 rows with features on, just below and between the model's split thresholds."""
+    rng = np.random.default_rng(seed)
+    thresholds: list[list[float]] = [[] for _ in range(n_features)]
+    for node in onnx_model.graph.node:
+        if node.op_type != "TreeEnsembleClassifier":
+            continue
+        att = {a.name: a for a in node.attribute}
+        for fid, val, mode in zip(att["nodes_featureids"].ints, att["nodes_values"].floats,
+                                  att["nodes_modes"].strings):
+            if mode != b"LEAF":
+                thresholds[fid].append(val)
+    X = rng.normal(size=(n, n_features)).astype(np.float32)
+    for j, thr in enumerate(thresholds):
+        if not thr:
+            continue
+        t = np.asarray(thr, np.float32)
+        pick = t[rng.integers(0, t.size, n)]
+        below = np.nextafter(pick, np.float32(-np.inf))
+        between = rng.uniform(t.min() - 1.0, t.max() + 1.0, n).astype(np.float32)
+        kind = rng.integers(0, 3, n)
+        X[:, j] = np.where(kind == 0, pick, np.where(kind == 1, below, between))
+    X[rng.random(X.shape) < 0.05] = np.nan
+    return X
+
+
+class _OnnxRunner:
+    """onnxruntime session, one thread, with a pre-bound single-row I/O binding."""
+
+    def __init__(self, onnx_model, n_features: int, n_classes: int):
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        self.session = ort.InferenceSession(onnx_model.SerializeToString(), so,
+                                            providers=["CPUExecutionProvider"])
+        self.input_name = self.session.get_inputs()[0].name
+        # The converter emits (label int64 [N], probabilities float [N, K]); no ZipMap.
+        probs = [o for o in self.session.get_outputs()
+                 if o.type == "tensor(float)" and len(o.shape) == 2]
+        if len(probs) != 1 or probs[0].shape[1] not in (n_classes, None):
+            raise ConversionError("no [N, n_classes] float probability output in the ONNX model: "
+                                  + str([(o.name, o.type, o.shape) for o in self.session.get_outputs()]))
+        self.prob_name = probs[0].name
+        self.n_features = n_features
+        self.n_classes = n_classes
+
+        # Single-row path: input and output live in our own buffers; a call is
+        # "copy the row in, run, copy the row out" with no per-call allocation or dict building.
+        # (Measured per call at 50 x 4 trees: sess.run ~15 us, run_with_ort_values ~64 us,
+        # io_binding ~9-12 us.)
+        self._in = np.zeros((1, n_features), np.float32)
+        self._out = np.zeros((1, n_classes), np.float32)
+        self._in_value = ort.OrtValue.ortvalue_from_numpy(self._in)   # shares self._in's memory
+        self._binding = self.session.io_binding()
+        self._binding.bind_ortvalue_input(self.input_name, self._in_value)
+        self._binding.bind_output(self.prob_name, "cpu", 0, np.float32, [1, n_classes],
+                                  self._out.ctypes.data)
+        self._run_bound = self.session.run_with_iobinding
+
+    def one(self, x: np.ndarray) -> np.ndarray:
+        self._in[0] = x                      # casts to float32 in place
+        self._run_bound(self._binding)
+        return self._out[0].copy()           # the buffer is reused by the next call
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        X = np.ascontiguousarray(X, dtype=np.float32)
+        return self.session.run([self.prob_name], {self.input_name: X})[0]
+
+
+class Classifier:
+    """Loads models/<name>.ubj; predict_proba(x) for one row (shape (4,)) or a batch (k,4) -> (4,) / (k,4) probabilities.
+
+    booster_or_path: an ``xgboost.Booster``, a path to a saved model, or a bare name resolved as
+    ``MODELS_DIR/<name>.ubj`` (``MODELS_DIR`` = ``$PROPVENT_MODELS`` or ``<repo>/models``).
+    backend: "onnx" (raise ConversionError if the exact conversion fails), "xgboost"
+    (``Booster.inplace_predict``, one thread), or "auto" (onnx, else xgboost with a warning).
+    After construction ``backend`` is the backend actually in use and ``fallback_reason`` says
+    why "auto" fell back (None otherwise). Probabilities are float32.
+    """
+
+    def __init__(self, booster_or_path, backend: str = "auto"):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        booster, self.source = _load_booster(booster_or_path)
+        self.n_features, self.n_classes = _model_info(booster)
+        # Own copy, pinned to one thread (a 1 kHz loop must not wake a thread pool on 2 cores);
+        # the caller's Booster is left untouched.
+        self._booster = booster.copy()
+        self._booster.set_param({"nthread": 1})
+        self._row_shape = (self.n_features,)
+        self._onnx: _OnnxRunner | None = None
+        self.fallback_reason: str | None = None
+        self.max_verify_error: float | None = None
+
+        if backend in ("auto", "onnx"):
+            try:
+                self._onnx = self._build_onnx()
+            except Exception as e:  # noqa: BLE001 - any converter/runtime failure means "no onnx"
+                if backend == "onnx":
+                    if isinstance(e, ConversionError):
+                        raise
+                    raise ConversionError(f"ONNX conversion of {self.source} failed: {e!r}") from e
+                self.fallback_reason = f"{type(e).__name__}: {e}"
+                log.warning("ONNX backend unavailable for %s (%s); falling back to XGBoost "
+                            "inplace_predict (~0.1-0.5 ms per sample)", self.source,
+                            self.fallback_reason)
+        self.backend = "onnx" if self._onnx is not None else "xgboost"
+
+    def _build_onnx(self) -> _OnnxRunner:
+        model = booster_to_onnx(self._booster, self.n_features)
+        runner = _OnnxRunner(model, self.n_features, self.n_classes)
+        # Load-time exactness check, batch and single-row paths, against XGBoost itself.
+        X = _probe_rows(model, self.n_features)
+        ref = self._booster.inplace_predict(X)
+        err = float(np.max(np.abs(runner.batch(X) - ref)))
+        k = 32
+        err1 = float(max(np.max(np.abs(runner.one(X[i]) - ref[i])) for i in range(k)))
+        self.max_verify_error = max(err, err1)
+        if not self.max_verify_error <= VERIFY_ATOL:       # also catches NaN
+            raise ConversionError(f"ONNX model disagrees with XGBoost by {self.max_verify_error:.3g} "
+                                  f"(> {VERIFY_ATOL}) on probe rows")
+        return runner
+
+    def predict_proba(self, x) -> np.ndarray:
+        """(n_features,) -> (n_classes,), or (k, n_features) -> (k, n_classes), float32."""
+        x = np.asarray(x)
+        if x.ndim == 1:
+            if x.shape != self._row_shape:
+                raise ValueError(f"expected a row of {self.n_features} features, got shape {x.shape}")
+            if self._onnx is not None:
+                return self._onnx.one(x)
+            return self._booster.inplace_predict(x.reshape(1, -1))[0]
+        if x.ndim == 2:
+            if x.shape[1] != self.n_features:
+                raise ValueError(f"expected (k, {self.n_features}) features, got shape {x.shape}")
+            if x.shape[0] == 0:
+                return np.empty((0, self.n_classes), np.float32)
+            if self._onnx is not None:
+                return self._onnx.batch(x)
+            return self._booster.inplace_predict(x)
+        raise ValueError(f"expected shape ({self.n_features},) or (k, {self.n_features}), got {x.shape}")
+
+    def predict_state(self, x) -> int | np.ndarray:
+        """Most probable ventilation state, 1..n_classes (argmax + 1): an int for one row."""
+        p = self.predict_proba(x)
+        if p.ndim == 1:
+            return int(p.argmax()) + 1
+        return p.argmax(axis=1) + 1
+
+    def __repr__(self) -> str:
+        return (f"Classifier({self.source!r}, backend={self.backend!r}, "
+                f"n_features={self.n_features}, n_classes={self.n_classes})")

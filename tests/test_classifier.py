@@ -1,0 +1,194 @@
+"""monitor.classifier: the ONNX path must reproduce XGBoost's own probabilities (no timings here)."""
+import logging
+
+import numpy as np
+import pytest
+import xgboost as xgb
+
+from monitor import classifier as clf_mod
+from monitor.classifier import Classifier, ConversionError
+
+N_FEATURES, N_CLASSES = 4, 4
+ATOL = 1e-5
+
+
+def _dataset(n, seed):
+    """Synthetic 4-class problem; feature 3 is quantised so test rows sit exactly on split thresholds."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, N_FEATURES)).astype(np.float32)
+    X[:, 3] = np.round(X[:, 3] * 4) / 4
+    score = X[:, 0] + 0.6 * X[:, 1] * X[:, 2] + 0.4 * X[:, 3] + 0.3 * rng.normal(size=n)
+    y = np.digitize(score, [-1.0, 0.0, 1.0])            # 0..3 = states 1..4
+    return X, y
+
+
+def _train(rounds=120, max_depth=5, feature_names=None, **extra):
+    X, y = _dataset(3000, seed=0)
+    params = {"objective": "multi:softprob", "num_class": N_CLASSES, "max_depth": max_depth,
+              "eta": 0.2, "nthread": 1, "seed": 0, **extra}
+    return xgb.train(params, xgb.DMatrix(X, y, feature_names=feature_names), rounds)
+
+
+@pytest.fixture(scope="module")
+def booster():
+    return _train()
+
+
+@pytest.fixture(scope="module")
+def onnx_clf(booster):
+    clf = Classifier(booster, backend="onnx")
+    assert clf.backend == "onnx"
+    return clf
+
+
+@pytest.fixture(scope="module")
+def rows():
+    X, _ = _dataset(1000, seed=1)
+    X[::7] *= 3.0                                        # some rows outside the training range
+    train_X, _ = _dataset(3000, seed=0)
+    X[1::5] = train_X[:200]                              # rows the cut points were taken from
+    return X
+
+
+def test_onnx_batch_matches_xgboost(booster, onnx_clf, rows):
+    ref = booster.inplace_predict(rows)
+    got = onnx_clf.predict_proba(rows)
+    assert got.shape == (len(rows), N_CLASSES)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, atol=1e-5)
+
+
+def test_onnx_single_row_matches_xgboost(booster, onnx_clf, rows):
+    ref = booster.inplace_predict(rows)
+    got = np.stack([onnx_clf.predict_proba(r) for r in rows])
+    assert got.shape == (len(rows), N_CLASSES)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=ATOL)
+    # float64 rows go through the same float32 cast XGBoost applies internally
+    got64 = np.stack([onnx_clf.predict_proba(r.astype(np.float64)) for r in rows[:100]])
+    np.testing.assert_allclose(got64, ref[:100], rtol=0, atol=ATOL)
+    one = onnx_clf.predict_proba(list(map(float, rows[0])))    # plain list works too
+    np.testing.assert_allclose(one, ref[0], rtol=0, atol=ATOL)
+
+
+def test_missing_values_follow_default_direction(booster, onnx_clf, rows):
+    X = rows.copy()
+    X[np.random.default_rng(2).random(X.shape) < 0.2] = np.nan
+    ref = booster.inplace_predict(X)
+    np.testing.assert_allclose(onnx_clf.predict_proba(X), ref, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(onnx_clf.predict_proba(X[3]), ref[3], rtol=0, atol=ATOL)
+
+
+def test_single_row_result_is_not_a_reused_buffer(onnx_clf, rows):
+    p0 = onnx_clf.predict_proba(rows[0])
+    keep = p0.copy()
+    onnx_clf.predict_proba(rows[1])
+    np.testing.assert_array_equal(p0, keep)
+
+
+def test_load_time_check_ran(onnx_clf):
+    assert onnx_clf.max_verify_error is not None and onnx_clf.max_verify_error <= ATOL
+    assert onnx_clf.fallback_reason is None
+
+
+def test_predict_state(booster, onnx_clf, rows):
+    ref = booster.inplace_predict(rows)
+    states = onnx_clf.predict_state(rows)
+    assert states.shape == (len(rows),)
+    assert set(np.unique(states)) <= {1, 2, 3, 4}
+    assert len(np.unique(states)) >= 3                   # the model really discriminates
+    # identical except where two classes tie to within float rounding
+    top2 = np.sort(ref, axis=1)[:, -2:]
+    clear = (top2[:, 1] - top2[:, 0]) > 1e-4
+    np.testing.assert_array_equal(states[clear], ref.argmax(axis=1)[clear] + 1)
+    s = onnx_clf.predict_state(rows[0])
+    assert isinstance(s, int) and 1 <= s <= 4
+
+
+def test_round_trip_ubj_file(booster, tmp_path, rows):
+    path = tmp_path / "vent.ubj"
+    booster.save_model(path)
+    for backend in ("auto", "onnx", "xgboost"):
+        clf = Classifier(path, backend=backend)
+        assert clf.backend == ("xgboost" if backend == "xgboost" else "onnx")
+        np.testing.assert_allclose(clf.predict_proba(rows), booster.inplace_predict(rows),
+                                   rtol=0, atol=ATOL)
+    assert Classifier(str(path), backend="xgboost").source == str(path)
+
+
+def test_bare_name_resolves_in_models_dir(booster, tmp_path, monkeypatch, rows):
+    booster.save_model(tmp_path / "vent_a.ubj")
+    monkeypatch.setattr(clf_mod, "MODELS_DIR", tmp_path)
+    clf = Classifier("vent_a", backend="xgboost")
+    assert clf.source == str(tmp_path / "vent_a.ubj")
+    np.testing.assert_array_equal(clf.predict_proba(rows[:5]), booster.inplace_predict(rows[:5]))
+    with pytest.raises(FileNotFoundError, match="vent_b"):
+        Classifier("vent_b")
+
+
+def test_xgboost_backend(booster, rows):
+    clf = Classifier(booster, backend="xgboost")
+    assert clf.backend == "xgboost"
+    ref = booster.inplace_predict(rows[:50])
+    np.testing.assert_array_equal(clf.predict_proba(rows[:50]), ref)
+    np.testing.assert_array_equal(np.stack([clf.predict_proba(r) for r in rows[:50]]), ref)
+    assert clf.predict_state(rows[0]) == int(ref[0].argmax()) + 1
+
+
+def test_auto_falls_back_with_warning(booster, rows, monkeypatch, caplog):
+    def broken(*args, **kwargs):
+        raise RuntimeError("converter exploded")
+    monkeypatch.setattr(clf_mod, "booster_to_onnx", broken)
+    with caplog.at_level(logging.WARNING, logger="monitor.classifier"):
+        clf = Classifier(booster, backend="auto")
+    assert clf.backend == "xgboost"
+    assert "converter exploded" in clf.fallback_reason
+    assert any("falling back" in r.message for r in caplog.records)
+    np.testing.assert_array_equal(clf.predict_proba(rows[:5]), booster.inplace_predict(rows[:5]))
+    with pytest.raises(ConversionError):
+        Classifier(booster, backend="onnx")
+
+
+def test_inexact_conversion_is_rejected(booster, monkeypatch):
+    """A converter that silently changes the model (e.g. drops per-class intercepts) must not be used."""
+    real = clf_mod.booster_to_onnx
+
+    def shifted(b, n_features):
+        model = real(b, n_features)
+        for node in model.graph.node:
+            for a in node.attribute:
+                if a.name == "base_values":
+                    a.floats[:] = [a.floats[0]] * len(a.floats)
+        return model
+    monkeypatch.setattr(clf_mod, "booster_to_onnx", shifted)
+    with pytest.raises(ConversionError, match="disagrees"):
+        Classifier(booster, backend="onnx")
+    assert Classifier(booster, backend="auto").backend == "xgboost"
+
+
+def test_feature_names_do_not_block_conversion(rows):
+    b = _train(rounds=20, max_depth=3, feature_names=["omega", "current", "q", "h"])
+    clf = Classifier(b, backend="onnx")
+    np.testing.assert_allclose(clf.predict_proba(rows), b.inplace_predict(rows), rtol=0, atol=ATOL)
+    assert b.feature_names == ["omega", "current", "q", "h"]       # caller's Booster untouched
+
+
+def test_bad_inputs(onnx_clf, booster):
+    with pytest.raises(ValueError):
+        onnx_clf.predict_proba(np.zeros(3))
+    with pytest.raises(ValueError):
+        onnx_clf.predict_proba(np.zeros(1))                # would broadcast silently otherwise
+    with pytest.raises(ValueError):
+        onnx_clf.predict_proba(np.zeros((2, 5)))
+    with pytest.raises(ValueError):
+        onnx_clf.predict_proba(np.zeros((1, 2, 4)))
+    assert onnx_clf.predict_proba(np.zeros((0, 4))).shape == (0, N_CLASSES)
+    with pytest.raises(ValueError):
+        Classifier(booster, backend="tl2cgen")
+
+
+def test_rejects_non_softprob_model():
+    X, y = _dataset(300, seed=3)
+    b = xgb.train({"objective": "multi:softmax", "num_class": N_CLASSES, "nthread": 1},
+                  xgb.DMatrix(X, y), 5)
+    with pytest.raises(ValueError, match="multi:softprob"):
+        Classifier(b)

@@ -1,0 +1,156 @@
+"""monitor.recording: batched Rerun logging, reading .rrd files back, `propvent review`."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from monitor.recording import Recorder, format_summary, review_main, summarize
+
+RERUN_CLI = Path(sys.executable).parent / "rerun"
+N = 2000
+DENSE = ["signals/i_a", "signals/speed_rpm", "features/rms", "state/predicted"]
+EVENTS = [(10, "commands/events", "mode -> 2", "INFO"),
+          (500, "commands/events", "mode -> 3", "INFO"),
+          (1234, "warnings", "malformed message: missing field 'seq'", "WARN")]
+
+
+def _write(path: Path, method: str, prefix: str = "") -> None:
+    seq = np.arange(N)
+    t = seq * 1e-3
+    rng = np.random.default_rng(1)
+    data = {k: rng.standard_normal(N) for k in DENSE}
+    with Recorder(path, flush_every=200, prefix=prefix, method=method,
+                  recording_id=f"test-{method}-{prefix}") as rec:
+        i = 0
+        for step in [1] * 150 + [7] * 50 + [100] * 16:  # single-row calls, odd blocks, big blocks
+            rec.log_rows(seq[i:i + step], t[i:i + step], {k: v[i:i + step] for k, v in data.items()})
+            i += step
+        rec.log_rows(seq[i:], t[i:], {k: v[i:] for k, v in data.items()})
+        # truth arrives late, in its own calls, with its own seqs (50 samples later)
+        for j in range(0, N, 100):
+            s = np.arange(j, j + 100) + 50
+            rec.log_rows(s, s * 1e-3, {"state/truth": (s // 500 % 4 + 1).astype(float)})
+        for s, path_, text, level in EVENTS:
+            rec.log_event(s, s * 1e-3, path_, text, level=level)
+
+
+@pytest.fixture(scope="module", params=["columns", "record_batch"])
+def recording(request, tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("rrd") / f"rec_{request.param}.rrd"
+    _write(path, request.param)
+    return path
+
+
+def test_rrd_verify_cli(recording):
+    assert RERUN_CLI.exists(), f"rerun CLI not found next to {sys.executable}"
+    r = subprocess.run([str(RERUN_CLI), "rrd", "verify", str(recording)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_summarize_entities_rows_ranges(recording):
+    s = summarize(recording)
+    ents = s["entities"]
+    expected = {"/" + k for k in DENSE} | {"/state/truth", "/commands/events", "/warnings"}
+    assert set(ents) == expected
+    for k in DENSE:
+        e = ents["/" + k]
+        assert e["rows"] == N
+        assert e["seq"] == (0, N - 1)
+        assert e["sim_time"] == pytest.approx((0.0, (N - 1) * 1e-3))
+        assert e["components"] == ["Scalars:scalars"]
+    assert ents["/state/truth"]["rows"] == N
+    assert ents["/state/truth"]["seq"] == (50, N + 49)
+    assert ents["/commands/events"]["rows"] == 2
+    assert ents["/warnings"]["rows"] == 1
+    assert "TextLog:text" in ents["/warnings"]["components"]
+    assert s["seq"] == (0, N + 49)
+    assert s["total_rows"] == 5 * N + 3
+    assert s["application_id"] == "propvent"
+    text = format_summary(s)
+    assert "/state/truth" in text and str(N) in text
+
+
+def test_blueprint_is_stored(recording):
+    from rerun.chunk import RrdReader
+    assert RrdReader(recording).blueprints(), "default blueprint missing from the .rrd"
+
+
+def test_disabled_recorder_is_noop(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    rec = Recorder(None)
+    assert not rec.enabled and rec.rec is None
+    rec.log_rows(np.arange(5), np.arange(5) * 1e-3, {"signals/i_a": np.ones(5)})
+    rec.log_rows(1, 0.001, {"signals/i_a": [1.0, 2.0, 3.0]})  # not even validated
+    rec.log_event(0, 0.0, "commands/events", "hello")
+    rec.flush()
+    rec.close()
+    rec.close()
+    assert rec.values_sent == 0
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_nan_dropped_and_length_checked(tmp_path):
+    path = tmp_path / "nan.rrd"
+    rec = Recorder(path, flush_every=50)
+    v = np.arange(100.0)
+    v[::4] = np.nan
+    rec.log_rows(np.arange(100), np.arange(100) * 1e-3, {"state/truth": v, "signals/i_a": np.ones(100)})
+    with pytest.raises(ValueError, match="signals/i_b"):
+        rec.log_rows(np.arange(3), np.arange(3) * 1e-3, {"signals/i_b": np.ones(2)})
+    rec.close()
+    ents = summarize(path)["entities"]
+    assert ents["/state/truth"]["rows"] == 75
+    assert ents["/signals/i_a"]["rows"] == 100
+
+
+def test_two_recorders_do_not_mix(tmp_path):
+    a = Recorder(tmp_path / "a.rrd", prefix="thr1")
+    b = Recorder(tmp_path / "b.rrd", prefix="thr2")
+    for r in (a, b):
+        r.log_rows(np.arange(10), np.arange(10) * 1e-3, {"signals/i_a": np.ones(10)})
+    a.close()
+    b.close()
+    assert set(summarize(tmp_path / "a.rrd")["entities"]) == {"/thr1/signals/i_a"}
+    assert set(summarize(tmp_path / "b.rrd")["entities"]) == {"/thr2/signals/i_a"}
+
+
+def test_review_cli(recording, tmp_path, capsys, monkeypatch):
+    assert review_main([str(recording), "--summary"]) == 0
+    out = capsys.readouterr().out
+    assert "/signals/i_a" in out and "2000" in out
+
+    missing = tmp_path / "nope.rrd"
+    assert review_main([str(missing)]) == 2
+    assert str(missing) in capsys.readouterr().err
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if sys.platform.startswith("linux"):
+        assert review_main([str(recording)]) != 0
+        assert "--summary" in capsys.readouterr().err
+
+
+def test_spawn_without_display_fails_fast(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if sys.platform.startswith("linux"):
+        with pytest.raises(RuntimeError, match="display"):
+            Recorder("", mode="spawn")
+    with pytest.raises(ValueError, match="mode"):
+        Recorder("x.rrd", mode="bogus")
+
+
+def test_review_registers_as_cli_subcommand(recording, capsys):
+    import argparse
+
+    from monitor import recording as mod
+    ap = argparse.ArgumentParser(prog="propvent")
+    mod.add_parser(ap.add_subparsers(dest="cmd", required=True), {})
+    args = ap.parse_args(["review", str(recording), "--summary"])
+    assert args.func(args) == 0
+    assert "/state/truth" in capsys.readouterr().out

@@ -1,0 +1,187 @@
+"""`propvent tune` and `propvent train`: hyperparameter search and the model that ships.
+
+tune: every optimiser (POA, PSO, GA, TPE, random) x every seed spends the same fit budget on the
+validation fitness (classification error by default, the paper's choice) of a split *inside* the
+training conditions. Verification conditions are never seen by any optimiser. Each run's best
+configuration is then refitted on all training rows and scored once on the verification
+conditions, for the comparison table only (reports/tuning.json); nothing is selected on it.
+
+train: fits one model and writes models/<name>.ubj + <name>.json. `--from-tuning` takes the
+configuration with the lowest *validation* fitness over all tuning runs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from monitor.pipeline import PipelineSettings
+from propvent import config
+from training import data, metrics, model
+from training.optimizers import NAMES, Space, minimize
+
+REPORTS = config.ROOT / "reports"
+XGB_DEFAULTS = {"max_depth": 6, "min_child_weight": 1.0, "n_estimators": 100, "alpha": 0.0, "lambda": 1.0,
+                "gamma": 0.0, "subsample": 1.0, "colsample_bytree": 1.0}  # XGBoost's own defaults (100 rounds as in sklearn's API)
+
+
+def prepare(seas, split: str, cfg=None):
+    """Rows, the verification conditions, and the training/validation masks of the tuning split."""
+    cfg = cfg or data.training_config()
+    rows, info = data.load_rows(seas, cfg=cfg)
+    reg_cats = info["categories"].get("regular") or next(iter(info["categories"].values()))
+    verif = data.verification_conditions(reg_cats, cfg)
+    train_rows = rows.take(~np.isin(rows.cond, verif))
+    if split == "random":
+        tr, va = data.random_split(len(train_rows), cfg["splits"]["random_test_fraction"], cfg["splits"]["split_seed"])
+    elif split == "time":
+        tr, va = data.time_block_split(train_rows, cfg["splits"]["val_fraction"])
+    else:
+        raise ValueError(f"split must be 'time' or 'random', not {split!r}")
+    return rows, train_rows, tr, va, verif, info
+
+
+def _run_one(job):
+    """One optimiser run (a worker process): returns its record for reports/tuning.json."""
+    name, seed, seas, split, fit_kind, budget, storage, nthread = job
+    cfg = data.training_config()
+    rows, train_rows, tr, va, verif, info = prepare(seas, split, cfg)
+    Xtr, ytr, Xva, yva = train_rows.X[tr], train_rows.y[tr], train_rows.X[va], train_rows.y[va]
+
+    def objective(params):
+        b = model.fit(Xtr, ytr, params, cfg, seed=seed, nthread=nthread)
+        return metrics.fitness(yva, model.predict_state(b, Xva), fit_kind)
+
+    from training import study as store
+    study = store.open_study(store.study_name(name, seed), storage)
+    t0 = time.perf_counter()
+    res = minimize(objective, Space.from_config(), name, budget, seed, study=study)
+    wall = time.perf_counter() - t0
+    # refit the winner on all training rows and score it once on the verification conditions
+    b = model.fit(train_rows.X, train_rows.y, res.best_params, cfg, seed=seed, nthread=nthread)
+    ver = rows.take(np.isin(rows.cond, verif))
+    ver_metrics = metrics.summary(ver.y, model.predict_state(b, ver.X))
+    curve = np.minimum.accumulate([v for _, v in res.history]).tolist() if res.history else []
+    return {"optimizer": name, "seed": seed, "budget": budget, "fits": res.n_fits, "replayed": res.n_replayed,
+            "best_params": res.best_params, "best_validation": res.best_value, "curve": curve,
+            "verification": ver_metrics, "wall_s": round(wall, 1), "study": store.study_name(name, seed)}
+
+
+def baseline_record(seas, split, fit_kind, seed, nthread):
+    """XGBoost with default hyperparameters, scored like a tuning run (validation and verification)."""
+    cfg = data.training_config()
+    rows, train_rows, tr, va, verif, _ = prepare(seas, split, cfg)
+    b = model.fit(train_rows.X[tr], train_rows.y[tr], XGB_DEFAULTS, cfg, seed=seed, nthread=nthread)
+    val = metrics.fitness(train_rows.y[va], model.predict_state(b, train_rows.X[va]), fit_kind)
+    b = model.fit(train_rows.X, train_rows.y, XGB_DEFAULTS, cfg, seed=seed, nthread=nthread)
+    ver = rows.take(np.isin(rows.cond, verif))
+    return {"optimizer": "xgboost-default", "seed": seed, "best_params": XGB_DEFAULTS, "best_validation": val,
+            "verification": metrics.summary(ver.y, model.predict_state(b, ver.X))}
+
+
+def tune_main(a):
+    cfg_t = config.load("tuning.toml")
+    seas = tuple(a.seas.split(","))
+    optimizers = a.optimizers.split(",")
+    for o in optimizers:
+        if o not in NAMES:
+            raise ValueError(f"unknown optimiser {o!r}; choose from {', '.join(NAMES)}")
+    seeds = [int(s) for s in a.seeds.split(",")] if a.seeds else cfg_t["budget"]["seeds"]
+    budget = a.budget or cfg_t["budget"]["fits_per_run"]
+    jobs = max(1, min(a.jobs, os.cpu_count() or 1))
+    nthread = max(1, (os.cpu_count() or 1) // jobs)  # workers x threads <= cores
+    # make the rows cache once, before workers race to build it
+    _, train_rows, tr, va, verif, _ = prepare(seas, a.split)
+    print(f"tune: {len(optimizers)} optimisers x {len(seeds)} seeds x {budget} fits; {tr.sum()} training / "
+          f"{va.sum()} validation rows ({a.split} split); verification conditions {verif} never seen; "
+          f"{jobs} workers x {nthread} threads", flush=True)
+    work = [(o, s, seas, a.split, a.fitness, budget, a.storage, nthread) for s in seeds for o in optimizers]
+    t0 = time.perf_counter()
+    records = [baseline_record(seas, a.split, a.fitness, s, nthread) for s in seeds]
+    from tqdm import tqdm
+    with ProcessPoolExecutor(max_workers=jobs) as ex:
+        for rec in tqdm(ex.map(_run_one, work), total=len(work), desc="tuning runs", unit="run"):
+            records.append(rec)
+            tqdm.write(f"  {rec['optimizer']:>6} seed {rec['seed']}: validation {rec['best_validation']:.4f}, "
+                       f"verification accuracy {rec['verification']['accuracy']:.4f} ({rec['wall_s']:.0f} s)")
+    out = {"seas": seas, "split": a.split, "fitness": a.fitness, "budget": budget, "seeds": seeds,
+           "verification_conditions": verif, "wall_s": round(time.perf_counter() - t0, 1), "jobs": jobs,
+           "nthread": nthread, "runs": records}
+    path = Path(a.out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"wrote {path} ({out['wall_s']:.0f} s)")
+    return 0
+
+
+def best_from_tuning(path) -> dict:
+    """The run with the lowest validation fitness (never the verification score)."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{p} not found: run `propvent tune` first, or train with --default-hyper")
+    runs = [r for r in json.loads(p.read_text())["runs"] if r["optimizer"] != "xgboost-default"]
+    if not runs:
+        raise ValueError(f"{p} holds no tuning runs")
+    return min(runs, key=lambda r: r["best_validation"])
+
+
+def train_main(a):
+    cfg = data.training_config()
+    seas = tuple(a.seas.split(","))
+    if a.params:
+        hyper, source = json.loads(a.params), "--params"
+    elif a.from_tuning:
+        best = best_from_tuning(a.from_tuning)
+        hyper, source = best["best_params"], f"{a.from_tuning}: {best['optimizer']} seed {best['seed']} (lowest validation fitness)"
+    else:
+        hyper, source = dict(XGB_DEFAULTS), "XGBoost defaults"
+    rows, train_rows, tr, va, verif, info = prepare(seas, "time", cfg)
+    # validation score of this configuration (time-blocked), then the shipped fit on all training rows
+    b_val = model.fit(train_rows.X[tr], train_rows.y[tr], hyper, cfg, seed=a.seed)
+    val = metrics.summary(train_rows.y[va], model.predict_state(b_val, train_rows.X[va]))
+    booster = model.fit(train_rows.X, train_rows.y, hyper, cfg, seed=a.seed)
+    plant = config.plant_params()
+    manifest = {
+        "kind": "propvent-model", "name": a.name, "pipeline": PipelineSettings.from_config().as_dict(),
+        "feature_names": list(PipelineSettings.from_config().feature_names),
+        "classes": {"0": 1, "1": 2, "2": 3, "3": 4},
+        "label_thresholds": plant["ventilation"], "plant_config_hash": config.digest(plant),
+        "datasets": info["datasets"], "seas": seas, "verification_conditions_excluded": verif,
+        "training_rows": int(len(train_rows)), "hyperparameters": hyper, "hyperparameter_source": source,
+        "xgboost": cfg["xgboost"], "seed": a.seed, "metrics": {"time_block_validation": val},
+    }
+    path = model.save_model(booster, a.out or a.name, manifest)
+    print(f"wrote {path} and {path.with_suffix('.json').name}: {len(train_rows)} rows from {seas}, "
+          f"hyperparameters from {source}; time-blocked validation accuracy {val['accuracy']:.4f}, "
+          f"balanced {val['balanced_accuracy']:.4f}")
+    return 0
+
+
+def add_parser(sub, rt):
+    cfg_t = config.load("tuning.toml")
+    p = sub.add_parser("tune", help="POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)")
+    p.add_argument("--optimizers", default=",".join(NAMES))
+    p.add_argument("--seeds", default=None, help=f"comma list (default {cfg_t['budget']['seeds']})")
+    p.add_argument("--budget", type=int, default=None, help=f"fits per run (default {cfg_t['budget']['fits_per_run']})")
+    p.add_argument("--seas", default="regular,irregular")
+    p.add_argument("--split", choices=("time", "random"), default="time",
+                   help="validation split inside training conditions: time-blocked (honest) or the paper's random 70/30")
+    p.add_argument("--fitness", choices=("error", "balanced"), default="error")
+    p.add_argument("--storage", default=None, help="Optuna storage URL (default configs/tuning.toml [store])")
+    p.add_argument("--jobs", type=int, default=2, help="parallel runs; threads per fit = cores / jobs")
+    p.add_argument("--out", default=str(REPORTS / "tuning.json"))
+    p.set_defaults(func=tune_main)
+
+    p = sub.add_parser("train", help="fit and save a model with its manifest")
+    p.add_argument("--name", default="default")
+    p.add_argument("--out", default=None, help="path of the .ubj (default models/<name>.ubj)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--from-tuning", default=None, help="reports/tuning.json: take the lowest validation fitness")
+    g.add_argument("--params", default=None, help="hyperparameters as JSON")
+    p.add_argument("--seas", default="regular,irregular")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=train_main)

@@ -9,7 +9,9 @@ microseconds:
 - `RollingRMS`: per-phase RMS of the three phase currents over a fixed window;
 - `SteadyKalman`: constant-velocity Kalman filter (value, rate) whose steady-state gain is designed
   with filterpy; smooths speed and RMS current and gives their rates.
-Features (SI): omega [rad/s], domega [rad/s^2], i_rms [A], di_rms [A/s].
+Features (SI): omega [rad/s], domega [rad/s^2], i_rms [A], di_rms [A/s] (the paper's four), and
+mode (0 normal, 1 adverse): the drive's own control mode, carried by every sample, because adverse
+mode (power control) changes how a ventilation looks in current and speed.
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ class PipelineSettings:
     speed_r: float
     current_q: float
     current_r: float
-    feature_names: tuple = ("omega", "domega", "i_rms", "di_rms")
+    feature_names: tuple = ("omega", "domega", "i_rms", "di_rms", "mode")
 
     @classmethod
     def from_config(cls, cfg: dict | None = None):
@@ -146,8 +148,14 @@ def _rate_zi(b, a, z0):
     return signal.lfiltic(b, a, y=[0.0] * (len(a) - 1), x=[z0] * (len(b) - 1))
 
 
+def mode_values(mode) -> np.ndarray:
+    """'adverse' -> 1.0, 'normal' -> 0.0 (numbers pass through)."""
+    m = np.asarray(mode)
+    return (m == "adverse").astype(float) if m.dtype.kind in "OUS" else m.astype(float)
+
+
 class FeaturePipeline:
-    """Samples (i_abc [A], speed [rpm]) -> features (omega, domega, i_rms, di_rms), SI units."""
+    """Samples (i_abc [A], speed [rpm], mode) -> features (omega, domega, i_rms, di_rms, mode), SI units."""
 
     def __init__(self, settings: PipelineSettings | None = None):
         self.settings = settings or PipelineSettings.from_config()
@@ -158,19 +166,21 @@ class FeaturePipeline:
         self.kf_current = SteadyKalman(dt, s.current_q, s.current_r)
         self.last_rms = 0.0
 
-    def update(self, i_abc, speed_rpm: float):
-        """One sample -> (omega, domega, i_rms, di_rms)."""
+    def update(self, i_abc, speed_rpm: float, mode: str = "normal"):
+        """One sample -> (omega, domega, i_rms, di_rms, mode)."""
         self.last_rms = self.rms.update(i_abc[0], i_abc[1], i_abc[2])
         w, dw = self.kf_speed.update(speed_rpm * RPM)
         i, di = self.kf_current.update(self.last_rms)
-        return w, dw, i, di
+        return w, dw, i, di, (1.0 if mode == "adverse" else 0.0)
 
-    def replay(self, i_abc: np.ndarray, speed_rpm: np.ndarray) -> np.ndarray:
-        """A whole stream at once -> (N, 4) features, equal to calling update sample by sample."""
+    def replay(self, i_abc: np.ndarray, speed_rpm: np.ndarray, mode=None) -> np.ndarray:
+        """A whole stream at once -> (N, 5) features, equal to calling update sample by sample.
+        mode: array of "normal"/"adverse" (or 0/1), default all normal."""
         rms = self.rms.replay(np.asarray(i_abc, dtype=float))
         w, dw = self.kf_speed.replay(np.asarray(speed_rpm, dtype=float) * RPM)
         i, di = self.kf_current.replay(rms)
-        return np.column_stack([w, dw, i, di])
+        m = np.zeros(len(w)) if mode is None else mode_values(mode)
+        return np.column_stack([w, dw, i, di, m])
 
     def replay_raw_rms(self, i_abc: np.ndarray) -> np.ndarray:
         return self.rms.replay(np.asarray(i_abc, dtype=float))

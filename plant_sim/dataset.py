@@ -20,10 +20,43 @@ TRUTH_COLUMNS = ("lam", "h_over_R", "beta_T", "beta_Q", "Q_m", "Q_p", "T_p", "Q_
                  "zeta_p", "heave", "pitch", "P_m", "level", "state")
 
 
-def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, block=None, progress=False):
-    """Run the plant for `duration` s and return one dict of columns per condition (numpy arrays)."""
+class TruthSwitching:
+    """Switch commands for training data, so the data hold both control modes the way a monitor in
+    closed loop produces them (adverse mode changes the signals): each ventilation episode (true
+    level >= partial) is answered with adverse mode with probability `p_act` (seeded), through the
+    monitor's own DebouncedSwitch with its debounce and hold times. configs/plant.toml [dataset]."""
+
+    def __init__(self, n: int, p_act: float, debounce: float, hold: float, seed_seq: np.random.SeedSequence):
+        from monitor.strategy import DebouncedSwitch
+        self.rng = np.random.default_rng(seed_seq)
+        self.switches = [DebouncedSwitch(debounce, hold) for _ in range(n)]
+        self.p_act = p_act
+        self.prev = np.zeros(n, dtype=int)
+        self.act = np.zeros(n, dtype=bool)
+
+    def update(self, plant: Plant, t: float, level: np.ndarray):
+        new = (level > 0) & (self.prev == 0)
+        draws = self.rng.random(len(level))
+        self.act = np.where(new, draws < self.p_act, self.act)
+        self.prev = level
+        for c, sw in enumerate(self.switches):
+            plant.set_mode(sw.update(t, bool(level[c] > 0 and self.act[c])), c)
+
+
+def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, block=None, progress=False,
+             switching: bool | None = None):
+    """Run the plant for `duration` s and return one dict of columns per condition (numpy arrays).
+    switching: apply TruthSwitching (default: configs/plant.toml [dataset] switching); commands take
+    effect at block boundaries of `switch_block` samples."""
     plant = Plant(params, conditions, sea, seed, rate)
     total = int(round(duration * rate))
+    ds = params.get("dataset", {})
+    switching = ds.get("switching", False) if switching is None else switching
+    sw = None
+    if switching:
+        sw = TruthSwitching(len(conditions), ds["p_act"], ds["debounce"], ds["hold"],
+                            np.random.SeedSequence([int(seed), 7919, 0 if sea == "regular" else 1]))
+        block = ds["switch_block"]
     block = block or int(rate)
     parts = []
     bar = None
@@ -35,6 +68,8 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
         m = min(block, total - done)
         parts.append(plant.step(m))
         done += m
+        if sw is not None:
+            sw.update(plant, done / rate, parts[-1]["level"][:, -1])
         if bar is not None:
             bar.update(m / rate)
     if bar is not None:

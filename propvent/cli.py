@@ -67,6 +67,10 @@ def build_parser(argv=None):
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C)")
     p.add_argument("--batch", type=int, default=rt["publisher"]["batch"], help="samples per message")
     p.add_argument("--max-command-age", type=float, default=rt["publisher"]["max_command_age"])
+    p.add_argument("--thrusters", type=int, default=1, help="K thrusters in this process (pod1..podK)")
+    p.add_argument("--watch-state", action="store_true", help=argparse.SUPPRESS)  # bench: time the monitor's output back here
+    p.add_argument("--wait-monitor", type=float, default=0.0, metavar="S",
+                   help="wait up to S s for a monitor's liveliness token before publishing")
     _sea(p)
     _add_zenoh(p, rt)
     p.set_defaults(func=cmd_sim)
@@ -104,15 +108,27 @@ EXTRA: dict[str, tuple[str, str]] = {
     "tune": ("training.tune", "POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)"),
     "train": ("training.tune", "fit and save a model with its manifest"),
     "review": ("monitor.recording", "open a Rerun recording, or --summary to print what it holds"),
+    "monitor": ("monitor.live", "live monitor: classify every sample, switch, log to Rerun"),
+    "demo": ("propvent.demo", "plant + monitor over Zenoh in closed loop, Rerun recording, summary"),
+    "bench": ("propvent.bench", "latency benchmark: simulator + monitor processes vs a bare Zenoh echo"),
 }
 
 
+def _pin_cpu():
+    """PROPVENT_CPU=N pins this process to core N before Zenoh, XGBoost or Rerun start threads (bench)."""
+    import os
+    cpu = os.environ.get("PROPVENT_CPU")
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {int(c) for c in cpu.split(",")})
+
+
 def main(argv=None):
+    _pin_cpu()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(argv).parse_args(argv)
     try:
         return args.func(args) or 0
-    except (FileNotFoundError, ValueError) as e:
+    except (FileNotFoundError, ValueError, ConnectionError) as e:
         print(f"propvent {args.cmd}: error: {e}", file=sys.stderr)
         return 2
 

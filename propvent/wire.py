@@ -16,7 +16,12 @@ MODES = ("normal", "adverse")
 
 
 class WireError(ValueError):
-    """A message that is not a valid propvent v1 message; the text says why."""
+    """A message that is not a valid propvent v1 message; the text says why. kind: "malformed", or
+    "nan" when the structure is right but a number is NaN or infinite."""
+
+    def __init__(self, text: str, kind: str = "malformed"):
+        super().__init__(text)
+        self.kind = kind
 
 
 def key(prefix: str, vessel: str, thruster: str, topic: str) -> str:
@@ -54,8 +59,10 @@ def _int(obj, name):
 
 def _float(obj, name):
     v = obj.get(name)
-    if type(v) not in (int, float) or not math.isfinite(v):
-        raise WireError(f"field {name!r} must be a finite number, got {v!r}")
+    if type(v) not in (int, float):
+        raise WireError(f"field {name!r} must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise WireError(f"field {name!r} must be finite, got {v!r}", "nan")
     return float(v)
 
 
@@ -82,8 +89,10 @@ def _check_sample(s) -> dict:
         raise WireError(f"unsupported version {s.get('v')!r}")
     _int(s, "seq"), _int(s, "t_ns"), _float(s, "t_sim"), _float(s, "speed_rpm")
     i = s.get("i_abc")
-    if not isinstance(i, list) or len(i) != 3 or not all(type(x) in (int, float) and math.isfinite(x) for x in i):
-        raise WireError(f"field 'i_abc' must be 3 finite numbers, got {i!r}")
+    if not isinstance(i, list) or len(i) != 3 or not all(type(x) in (int, float) for x in i):
+        raise WireError(f"field 'i_abc' must be 3 numbers, got {i!r}")
+    if not all(math.isfinite(x) for x in i):
+        raise WireError(f"field 'i_abc' must be finite, got {i!r}", "nan")
     if s.get("mode") not in MODES:
         raise WireError(f"field 'mode' must be one of {MODES}, got {s.get('mode')!r}")
     return s

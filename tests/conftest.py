@@ -2,6 +2,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -23,3 +24,28 @@ def run_propvent(*args, timeout=120, check=True):
     if check and r.returncode != 0:
         raise AssertionError(f"propvent {' '.join(args)} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
     return r
+
+
+@pytest.fixture(scope="session")
+def small_model(tmp_path_factory):
+    """A real XGBoost model trained in seconds on a short simulation of conditions 3 (full
+    ventilation) and 13, through the real pipeline, saved with a real manifest."""
+    from monitor.pipeline import PipelineSettings
+    from plant_sim.dataset import simulate
+    from plant_sim.truth import category
+    from propvent import config
+    from training import data, model
+    cfg = data.training_config()
+    settings = PipelineSettings.from_config()
+    parts = []
+    for c, r in zip(config.parse_conditions("3,13"), simulate(config.plant_params(), config.parse_conditions("3,13"), 40.0, seed=11)):
+        parts.append(data.stream_rows(r, settings, 50.0, 2.0, c.no, "regular", category(r["level"])))
+    rows = data.Rows.concat(parts)
+    hyper = {"max_depth": 4, "n_estimators": 30, "min_child_weight": 1.0, "alpha": 0.0, "lambda": 1.0,
+             "gamma": 0.0, "subsample": 1.0, "colsample_bytree": 1.0}
+    b = model.fit(rows.X, rows.y, hyper, cfg, seed=0)
+    path = tmp_path_factory.mktemp("model") / "small.ubj"
+    model.save_model(b, path, {"kind": "propvent-model", "pipeline": settings.as_dict(), "hyperparameters": hyper,
+                               "feature_names": list(settings.feature_names)})
+    assert np.mean(model.predict_state(b, rows.X) == rows.y) > 0.8
+    return path

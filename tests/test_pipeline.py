@@ -9,15 +9,16 @@ from propvent import config
 
 @pytest.fixture(scope="module")
 def stream():
-    r = simulate(config.plant_params(), config.parse_conditions("4"), 8.0, seed=2)[0]
+    r = simulate(config.plant_params(), config.parse_conditions("4"), 12.0, seed=2)[0]
     return np.column_stack([r["i_a"], r["i_b"], r["i_c"]]), r["speed_rpm"], r
 
 
 def test_replay_equals_sample_by_sample(stream):
-    i_abc, rpm, _ = stream
-    fast = FeaturePipeline().replay(i_abc, rpm)
+    i_abc, rpm, r = stream
+    assert set(r["mode"]) == {"normal", "adverse"}  # the dataset switches, so both modes are replayed
+    fast = FeaturePipeline().replay(i_abc, rpm, r["mode"])
     fp = FeaturePipeline()
-    slow = np.array([fp.update(i_abc[k], rpm[k]) for k in range(len(rpm))])
+    slow = np.array([fp.update(i_abc[k], rpm[k], r["mode"][k]) for k in range(len(rpm))])
     scale = np.abs(slow).max(axis=0)
     np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-9 * scale.max())
     assert np.all(np.abs(fast - slow) <= 1e-9 * scale + 1e-12)

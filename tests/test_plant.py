@@ -57,7 +57,7 @@ def test_shaft_torque_balance_closes():
 
 def test_same_seed_same_samples_in_batch_and_realtime_blocks():
     conds = config.parse_conditions("3,4,13")
-    batch = simulate(P, conds, 2.0, seed=7, block=1000)[1]
+    batch = simulate(P, conds, 2.0, seed=7, block=1000, switching=False)[1]
     rt = Plant(P, [conds[1]], "regular", seed=7)
     blocks = [rt.step(1) for _ in range(300)] + [rt.step(17) for _ in range(100)]
     for k, rtol in (("speed_rpm", 1e-9), ("beta_T", 1e-6), ("Q_m", 1e-6)):  # truth columns are stored float32
@@ -65,7 +65,7 @@ def test_same_seed_same_samples_in_batch_and_realtime_blocks():
         np.testing.assert_allclose(got, batch[k][:len(got)], rtol=rtol, atol=1e-9)
     got = np.concatenate([b["i_abc"][0] for b in blocks])
     np.testing.assert_allclose(got[:, 0], batch["i_a"][:len(got)], rtol=1e-9, atol=1e-6)
-    other = simulate(P, [conds[1]], 2.0, seed=8)[0]
+    other = simulate(P, [conds[1]], 2.0, seed=8, switching=False)[0]
     assert not np.allclose(other["speed_rpm"], batch["speed_rpm"])
 
 
@@ -85,7 +85,7 @@ def test_all_three_categories_occur_in_regular_seas():
 
 def test_switch_to_adverse_limits_the_power_swing():
     conds = config.parse_conditions("4")
-    normal = simulate(P, conds, 40.0, seed=0)[0]
+    normal = simulate(P, conds, 40.0, seed=0, switching=False)[0]
     pl = Plant(P, conds, "regular", seed=0)
     pl.set_mode("adverse")
     adverse = np.concatenate([pl.step(1000)["P_m"][0] for _ in range(40)])

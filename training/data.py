@@ -24,7 +24,7 @@ def training_config() -> dict:
 @dataclass
 class Rows:
     """Feature rows with their labels and provenance (all arrays of equal length)."""
-    X: np.ndarray          # (N, 4) features, PipelineSettings.feature_names
+    X: np.ndarray          # (N, 5) features, PipelineSettings.feature_names
     y: np.ndarray          # (N,) states 1..4
     cond: np.ndarray       # (N,) Table 1 condition number
     sea: np.ndarray        # (N,) 0 regular, 1 irregular
@@ -51,7 +51,7 @@ def stream_rows(cols: dict, settings: PipelineSettings, train_rate: float, warmu
     rate = settings.sample_rate
     step = max(1, int(round(rate / train_rate)))
     i_abc = np.column_stack([cols["i_a"], cols["i_b"], cols["i_c"]])
-    feats = FeaturePipeline(settings).replay(i_abc, cols["speed_rpm"])
+    feats = FeaturePipeline(settings).replay(i_abc, cols["speed_rpm"], cols["mode"])
     keep = np.arange(int(round(warmup * rate)), len(feats), step)
     n = len(keep)
     return Rows(feats[keep], cols["state"][keep].astype(np.int8), np.full(n, cond_no, np.int16),

@@ -69,7 +69,11 @@ def study_name(name: str, seed: int, template: str | None = None) -> str:
 
 def open_study(name: str, storage: str | None = None, sampler=None) -> optuna.Study:
     """Create or load (load_if_exists) the minimisation study `name` in `storage`."""
-    return optuna.create_study(storage=resolve_storage(storage), study_name=name, sampler=sampler,
+    url = resolve_storage(storage)
+    if url and url.startswith("sqlite"):
+        # parallel tuning runs write to one file (one study each): wait for SQLite's lock, don't fail
+        url = optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 120}})
+    return optuna.create_study(storage=url, study_name=name, sampler=sampler,
                                direction="minimize", load_if_exists=True)
 
 

@@ -1,0 +1,359 @@
+"""`propvent monitor`: the live monitor beside the plant (or a drive), over Zenoh.
+
+Receives motor samples in its own loop (the Zenoh callback only queues the bytes), checks sequence
+numbers, runs the same FeaturePipeline as training, the classifier and the switching strategy per
+sample, publishes commands on .../cmd and its state on .../state, declares a liveliness token, and
+logs everything to Rerun in batches. Malformed, duplicate, out-of-order and NaN samples are counted,
+logged and skipped: they never crash the monitor and never produce a command.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import queue
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from monitor.classifier import Classifier
+from monitor.pipeline import FeaturePipeline, PipelineSettings
+from monitor.strategy import make_strategy
+from propvent import config, net, wire
+
+log = logging.getLogger("propvent.monitor")
+STAGES = ("decode", "features", "classifier", "strategy", "publish", "logging")
+LOG_BATCH = 100  # samples per Recorder.log_rows call
+
+
+class Monitor:
+    """One thruster's monitor. Transport-free core: `process(payload, recv_ns)` for motor messages,
+    `on_truth(payload)` for truth; `run()` adds the Zenoh loop."""
+
+    def __init__(self, model_path, strategy="predict", recorder=None, settings: PipelineSettings | None = None,
+                 publish_cmd=None, publish_state=None, decimate_state=10):
+        from training.model import load_model
+        self.settings = settings or PipelineSettings.from_config()
+        booster, self.manifest, self.model_path = load_model(model_path, self.settings)  # refuses other settings
+        self.classifier = Classifier(booster)
+        self.pipeline = FeaturePipeline(self.settings)
+        self.strategy_name = strategy
+        self.strategy = make_strategy(strategy, sample_rate=self.settings.sample_rate)
+        self.recorder = recorder
+        self.publish_cmd, self.publish_state = publish_cmd, publish_state
+        self.decimate = max(1, int(decimate_state))
+        self.mode = "normal"
+        self.cmd_seq = 0
+        self.last_seq = None
+        self.counts = {"samples": 0, "messages": 0, "malformed": 0, "gaps": 0, "lost": 0, "duplicates": 0,
+                       "out_of_order": 0, "nan": 0, "commands": 0, "truth_messages": 0, "truth_malformed": 0}
+        self.stage_ns = dict.fromkeys(STAGES, 0)
+        self.latency_us: list[float] = []
+        self.predicted: dict[int, int] = {}     # seq -> predicted state
+        self.modes: dict[int, str] = {}         # seq -> commanded mode after this sample
+        self.truth_state: dict[int, int] = {}   # seq -> true state (1..4), resolved late for 2/4
+        self.truth_level: dict[int, int] = {}
+        self.switch_on: list[int] = []          # seqs where adverse was commanded
+        self.switch_off: list[int] = []
+        self._buf = {k: [] for k in ("seq", "t", "i_a", "i_b", "i_c", "speed_rpm", "omega", "domega", "i_rms_raw",
+                                     "i_rms", "di_rms", "p1", "p2", "p3", "p4", "state", "mode", "latency_us")}
+        self._tbuf = {"seq": [], "t": [], "state": [], "level": [], "beta_T": []}
+        self._warned = 0
+
+    # --- motor samples ---------------------------------------------------------------------
+    def _bad(self, kind, why, seq=None):
+        self.counts[kind] += 1
+        if self._warned < 20:
+            log.warning("%s message skipped: %s", kind, why)
+            self._warned += 1
+        if self.recorder is not None:
+            self.recorder.log_event(seq if seq is not None else (self.last_seq or 0), 0.0, "events/input",
+                                    f"{kind}: {why}", "WARN")
+
+    def process(self, payload: bytes, recv_ns: int | None = None) -> None:
+        t0 = time.perf_counter_ns()
+        self.counts["messages"] += 1
+        try:
+            samples = wire.decode_samples(payload)
+        except wire.WireError as e:
+            self._bad(e.kind, str(e))
+            return
+        t1 = time.perf_counter_ns()
+        self.stage_ns["decode"] += t1 - t0
+        for s in samples:
+            self._one(s)
+
+    def _one(self, s: dict) -> None:
+        seq = s["seq"]
+        if self.last_seq is not None:
+            if seq == self.last_seq:
+                self._bad("duplicates", f"seq {seq} again", seq)
+                return
+            if seq < self.last_seq:
+                self._bad("out_of_order", f"seq {seq} after {self.last_seq}", seq)
+                return
+            if seq > self.last_seq + 1:
+                self.counts["gaps"] += 1
+                self.counts["lost"] += seq - self.last_seq - 1
+        self.last_seq = seq
+        i_abc, rpm = s["i_abc"], s["speed_rpm"]
+        ta = time.perf_counter_ns()
+        feats = self.pipeline.update(i_abc, rpm, s["mode"])
+        w, dw, i, di, _ = feats
+        tb = time.perf_counter_ns()
+        p = self.classifier.predict_proba(np.array(feats, dtype=np.float32))
+        state = int(np.argmax(p)) + 1
+        tc = time.perf_counter_ns()
+        if self.strategy_name == "observer":
+            mode = self.strategy.update(s["t_sim"], i, w)
+        else:
+            mode = self.strategy.update(s["t_sim"], state)
+        td = time.perf_counter_ns()
+        if mode != self.mode:
+            self.mode = mode
+            self.cmd_seq += 1
+            self.counts["commands"] += 1
+            (self.switch_on if mode == "adverse" else self.switch_off).append(seq)
+            if self.publish_cmd is not None:
+                self.publish_cmd(wire.pack(wire.command(self.cmd_seq, mode, state, seq)))
+            if self.recorder is not None:
+                self.recorder.log_event(seq, s["t_sim"], "commands/events", f"command {self.cmd_seq}: {mode} (state {state})")
+        lat = (wire.now_ns() - s["t_ns"]) / 1e3
+        if self.publish_state is not None and seq % self.decimate == 0:
+            self.publish_state(wire.pack(wire.monitor_state(seq, s["t_ns"], p, state, mode, lat)))
+        te = time.perf_counter_ns()
+        self.latency_us.append(lat)
+        self.predicted[seq] = state
+        self.modes[seq] = mode
+        self.counts["samples"] += 1
+        if self.recorder is not None:
+            b = self._buf
+            for k, v in (("seq", seq), ("t", s["t_sim"]), ("i_a", i_abc[0]), ("i_b", i_abc[1]), ("i_c", i_abc[2]),
+                         ("speed_rpm", rpm), ("omega", w), ("domega", dw), ("i_rms_raw", self.pipeline.last_rms),
+                         ("i_rms", i), ("di_rms", di), ("p1", p[0]), ("p2", p[1]), ("p3", p[2]), ("p4", p[3]),
+                         ("state", state), ("mode", 1.0 if mode == "adverse" else 0.0), ("latency_us", lat)):
+                b[k].append(v)
+            if len(b["seq"]) >= LOG_BATCH:
+                self.flush_log()
+        tf = time.perf_counter_ns()
+        for k, d in (("features", tb - ta), ("classifier", tc - tb), ("strategy", td - tc), ("publish", te - td),
+                     ("logging", tf - te)):
+            self.stage_ns[k] += d
+
+    def flush_log(self):
+        b = self._buf
+        if self.recorder is None or not b["seq"]:
+            return
+        cols = {"signals/i_a": b["i_a"], "signals/i_b": b["i_b"], "signals/i_c": b["i_c"], "signals/speed_rpm": b["speed_rpm"],
+                "features/omega": b["omega"], "features/domega": b["domega"], "features/i_rms_raw": b["i_rms_raw"],
+                "features/i_rms": b["i_rms"], "features/di_rms": b["di_rms"],
+                "state/p/1": b["p1"], "state/p/2": b["p2"], "state/p/3": b["p3"], "state/p/4": b["p4"],
+                "state/predicted": b["state"], "commands/mode": b["mode"], "latency/end_to_end_us": b["latency_us"]}
+        self.recorder.log_rows(b["seq"], b["t"], {k: np.asarray(v, float) for k, v in cols.items()})
+        for v in b.values():
+            v.clear()
+        t = self._tbuf
+        if t["seq"]:
+            self.recorder.log_rows(t["seq"], t["t"], {"state/truth": np.asarray(t["state"], float),
+                                                      "truth/level": np.asarray(t["level"], float),
+                                                      "truth/beta_T": np.asarray(t["beta_T"], float)})
+            for v in t.values():
+                v.clear()
+
+    # --- truth (simulation only) -------------------------------------------------------------
+    def on_truth(self, payload: bytes) -> None:
+        try:
+            items = wire.decode_truth(payload)
+        except wire.WireError as e:
+            self.counts["truth_malformed"] += 1
+            log.debug("malformed truth: %s", e)
+            return
+        self.counts["truth_messages"] += 1
+        for it in items:
+            if it["kind"] == "truth":
+                self.truth_level[it["seq"]] = it["level"]
+                if it["state"]:
+                    self.truth_state[it["seq"]] = it["state"]
+                    self._truth_row(it["seq"], it["t_sim"], it["state"], it["level"], it["beta_T"])
+            else:
+                for k in range(it["seq_first"], it["seq_last"] + 1):
+                    self.truth_state[k] = it["state"]
+                    self._truth_row(k, k / self.settings.sample_rate, it["state"], 1, float("nan"))
+
+    def _truth_row(self, seq, t, state, level, beta):
+        if self.recorder is not None:
+            t_ = self._tbuf
+            t_["seq"].append(seq)
+            t_["t"].append(t)
+            t_["state"].append(state)
+            t_["level"].append(level)
+            t_["beta_T"].append(beta)
+
+    # --- summary -----------------------------------------------------------------------------
+    def summary(self) -> dict:
+        lat = np.array(self.latency_us) if self.latency_us else np.array([float("nan")])
+        n = max(1, self.counts["samples"])
+        common = sorted(set(self.predicted) & set(self.truth_state))
+        acc = float(np.mean([self.predicted[k] == self.truth_state[k] for k in common])) if common else None
+        ineffective = self._ineffective()
+        return {
+            "model": str(self.model_path), "strategy": self.strategy_name, "counts": dict(self.counts),
+            "accuracy_vs_truth": acc, "samples_with_truth": len(common),
+            "switches": len(self.switch_on), "ineffective_switches": ineffective,
+            "latency_us": {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
+                           "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
+            "stage_us_per_sample": {k: v / n / 1e3 for k, v in self.stage_ns.items()},
+            "compute_us_per_sample": sum(self.stage_ns.values()) / n / 1e3,
+            "classifier_backend": self.classifier.backend,
+        }
+
+    def _ineffective(self):
+        """Adverse-mode episodes (switch-on to switch-off or end) with no full ventilation in truth."""
+        if not self.truth_level:
+            return None
+        ends = self.switch_off + [max(self.predicted, default=0) + 1]
+        count = 0
+        for on in self.switch_on:
+            off = min([e for e in ends if e > on], default=ends[-1])
+            if not any(self.truth_level.get(k) == 2 for k in range(on, off)):
+                count += 1
+        return count
+
+
+def _recorder(a):
+    from monitor.recording import Recorder
+    if a.rerun:
+        return Recorder(a.rerun, "save", recording_id=None, prefix="")
+    if a.rerun_spawn:
+        return Recorder("", "spawn")
+    if a.rerun_connect:
+        return Recorder(a.rerun_connect, "connect")
+    return None
+
+
+def thruster_names(thruster: str, k: int) -> list[str]:
+    """The publisher's naming: `thruster` alone, or <name>1..<name>K (plant_sim.publisher)."""
+    return [thruster] if k == 1 else [f"{thruster.rstrip('0123456789')}{i + 1}" for i in range(k)]
+
+
+def run(a) -> dict:
+    """Zenoh loop: callbacks only queue bytes, this loop processes them; stop on a signal, --duration,
+    idle timeout or when the plant's liveliness token goes away. One Monitor per thruster."""
+    import zenoh
+    names = thruster_names(a.thruster, a.thrusters)
+    keys = [{t: wire.key(a.prefix, a.vessel, n, t) for t in ("motor", "truth", "cmd", "state", "alive")} for n in names]
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    stop = {"flag": False, "plant_gone": 0}
+    decimate = 1 if a.state_every_sample else config.load("strategy.toml")["switching"]["decimate_state"]
+    # the model is loaded and checked before any network I/O, so a wrong model fails fast and clearly
+    mons = [Monitor(a.model, a.strategy, None, decimate_state=decimate) for _ in keys]
+    rec = _recorder(a)
+    mons[0].recorder = rec
+    session = net.open_session(a.zenoh_config, a.listen, a.connect)
+    subs = []
+    for k, key in enumerate(keys):
+        mons[k].publish_cmd = session.declare_publisher(key["cmd"]).put
+        mons[k].publish_state = session.declare_publisher(key["state"]).put
+        subs.append(session.declare_subscriber(key["motor"], lambda s, k=k: q.put((0, k, s.payload.to_bytes()))))
+        subs.append(session.declare_subscriber(key["truth"], lambda s, k=k: q.put((1, k, s.payload.to_bytes()))))
+
+    def on_alive(s):
+        if s.kind == zenoh.SampleKind.DELETE:
+            stop["plant_gone"] += 1
+    subs.append(session.liveliness().declare_subscriber(keys[0]["alive"] + "/plant", on_alive, history=True))
+    tokens = [session.liveliness().declare_token(key["alive"] + "/monitor") for key in keys]
+
+    def _stop(*_):
+        stop["flag"] = True
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    log.info("monitor %s (%d thruster%s): model %s (%s), strategy %s, %s", keys[0]["motor"], len(keys),
+             "s" if len(keys) > 1 else "", mons[0].model_path, mons[0].classifier.backend, a.strategy, a.listen or a.connect)
+    t_start = time.monotonic()
+    cpu0 = time.process_time()
+    last_data = None
+
+    def handle(item):
+        kind, k, payload = item
+        mons[k].process(payload) if kind == 0 else mons[k].on_truth(payload)
+    try:
+        while not stop["flag"]:
+            try:
+                item = q.get(timeout=0.05)
+            except queue.Empty:
+                now = time.monotonic()
+                if (a.duration and now - t_start > a.duration) or stop["plant_gone"]:
+                    break
+                if last_data is not None and now - last_data > a.idle_timeout:
+                    log.info("no samples for %.1f s: stopping", a.idle_timeout)
+                    break
+                continue
+            last_data = time.monotonic()
+            handle(item)
+        while True:  # drain what already arrived
+            try:
+                handle(q.get_nowait())
+            except queue.Empty:
+                break
+    finally:
+        wall = max(1e-9, time.monotonic() - t_start)
+        cpu = 100.0 * (time.process_time() - cpu0) / wall
+        for m in mons:
+            m.flush_log()
+        summaries = [m.summary() for m in mons]
+        for t in tokens:
+            t.undeclare()
+        for s in subs:
+            s.undeclare()
+        session.close()
+        summary = dict(summaries[0])
+        summary["cpu_percent"] = cpu
+        if len(mons) > 1:
+            summary["thrusters"] = {n: s for n, s in zip(names, summaries)}
+            summary["counts"] = {c: sum(s["counts"][c] for s in summaries) for c in summaries[0]["counts"]}
+        if rec is not None:
+            rec.log_event(mons[0].last_seq or 0, 0.0, "events/summary", json.dumps(summaries[0])[:2000])
+            rec.close()
+            summary["recording"] = str(a.rerun) if a.rerun else None
+    return summary
+
+
+def main(a) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s monitor %(levelname)s %(message)s")
+    summary = run(a)
+    if a.summary_json:
+        Path(a.summary_json).write_text(json.dumps(summary, indent=1))
+    print(json.dumps({"monitor": summary}), flush=True)
+    return 0
+
+
+def add_parser(sub, rt):
+    p = sub.add_parser("monitor", help="live monitor: classify every sample, switch, log to Rerun")
+    p.add_argument("--model", default="default", help="models/<name>.ubj or a path (default: the committed default)")
+    p.add_argument("--strategy", choices=("predict", "identify", "observer"), default="predict")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--rerun", default=None, metavar="FILE.rrd", help="save the recording to a file")
+    g.add_argument("--rerun-spawn", action="store_true", help="spawn a Rerun viewer (needs a display)")
+    g.add_argument("--rerun-connect", default=None, metavar="URL", help="stream to a running viewer")
+    p.add_argument("--duration", type=float, default=None, help="stop after S seconds (default: until Ctrl-C or the plant exits)")
+    p.add_argument("--idle-timeout", type=float, default=5.0, help="stop when no sample arrived for S seconds")
+    p.add_argument("--summary-json", default=None, help="also write the summary to this file")
+    p.add_argument("--vessel", default=rt["topics"]["vessel"])
+    p.add_argument("--thruster", default=rt["topics"]["thruster"])
+    p.add_argument("--thrusters", type=int, default=1, help="K thrusters in this process (pod1..podK)")
+    p.add_argument("--state-every-sample", action="store_true", help=argparse.SUPPRESS)  # bench
+    p.add_argument("--prefix", default=rt["topics"]["prefix"], help=argparse.SUPPRESS)
+    p.add_argument("--zenoh-config", default=None)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--listen", default=None)
+    g.add_argument("--connect", default=None)
+    p.set_defaults(func=lambda a: main(_default_endpoint(a, rt)))
+
+
+def _default_endpoint(a, rt):
+    if a.listen is None and a.connect is None:
+        a.connect = rt["zenoh"]["default_endpoint"]
+    return a

@@ -1,0 +1,239 @@
+"""`propvent bench`: end-to-end latency and cost of the live monitor, beside a bare Zenoh echo.
+
+For every rate and thruster count: the simulator (pinned to core 0) and the monitor (core 1) run as
+separate processes over Zenoh on loopback. Measured, all from each sample's *scheduled* time
+(CLOCK_MONOTONIC, one machine, so no coordinated omission):
+- latency to the monitor's output (the monitor's own clock when its output for the sample is out);
+- latency until that output arrives back at the plant (the monitor publishes its state for every
+  sample in the bench; commands travel the same path and are timed too when they occur);
+- per-stage monitor cost (decode, features, classifier, strategy, publish, logging), CPU % per
+  process, losses (sequence gaps);
+- a bare Zenoh echo in the same run (source on core 0, echo on core 1) as the transport baseline.
+Timing on this VM is noisy (REFERENCE.md): compare p50s and ratios within one run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from propvent import config, net, wire
+
+
+def _cmd(*args):
+    return [sys.executable, "-m", "propvent.cli", *args]
+
+
+def _env(cpu):
+    env = dict(os.environ)
+    if (os.cpu_count() or 1) > 1:
+        env["PROPVENT_CPU"] = str(cpu)
+    return env
+
+
+def _last_json(text, key):
+    for line in reversed(text.strip().splitlines()):
+        if line.startswith("{") and f'"{key}"' in line:
+            return json.loads(line)[key]
+    return {}
+
+
+def run_pair(rate, thrusters, duration, model, recording=None):
+    """One simulator + monitor run; returns the measured figures."""
+    ep = f"tcp/127.0.0.1:{net.free_port()}"
+    batch = max(1, int(round(rate / 1000.0)))
+    mon_args = ["monitor", "--model", model, "--listen", ep, "--thrusters", str(thrusters), "--state-every-sample",
+                "--idle-timeout", "10"]
+    if recording:
+        mon_args += ["--rerun", recording]
+    mon = subprocess.Popen(_cmd(*mon_args), env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = subprocess.Popen(_cmd("sim", "--condition", "3", "--rate", str(rate), "--batch", str(batch), "--duration",
+                                str(duration), "--thrusters", str(thrusters), "--connect", ep, "--wait-monitor", "60",
+                                "--watch-state"),
+                           env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    s_out, s_err = sim.communicate(timeout=duration + 180)
+    m_out, m_err = mon.communicate(timeout=120)
+    s, m = _last_json(s_out, "sim"), _last_json(m_out, "monitor")
+    if not s or not m:
+        raise RuntimeError(f"bench run rate {rate} x{thrusters} failed:\nsim: {s_err[-2000:]}\nmonitor: {m_err[-2000:]}")
+    expected = int(round(rate * duration)) * thrusters
+    return {
+        "rate_hz": rate, "thrusters": thrusters, "batch": batch, "duration_s": duration,
+        "samples_expected": expected, "samples_received": m["counts"]["samples"], "lost": m["counts"]["lost"],
+        "missing": expected - m["counts"]["samples"],
+        "latency_to_monitor_output_us": m["latency_us"],
+        "latency_back_at_plant_us": s.get("output_back_us"), "command_back_us": s.get("command_back_us"),
+        "monitor_compute_us_per_sample": m["compute_us_per_sample"], "stage_us_per_sample": m["stage_us_per_sample"],
+        "classifier_backend": m["classifier_backend"],
+        "cpu_percent": {"sim": s.get("cpu_percent"), "monitor": m.get("cpu_percent")},
+        "publisher_lateness_us": {"p50": s["lateness_us_p50"], "p99": s["lateness_us_p99"]},
+    }
+
+
+def run_echo(rate, duration):
+    """Bare Zenoh baseline: source (core 0) publishes timestamped messages, echo (core 1) republishes them."""
+    ep = f"tcp/127.0.0.1:{net.free_port()}"
+    echo = subprocess.Popen([sys.executable, "-m", "propvent.bench", "echo", ep, str(duration + 30)], env=_env(1),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    src = subprocess.Popen([sys.executable, "-m", "propvent.bench", "source", ep, str(rate), str(duration)], env=_env(0),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    s_out, s_err = src.communicate(timeout=duration + 120)
+    e_out, _ = echo.communicate(timeout=60)
+    s, e = _last_json(s_out, "source"), _last_json(e_out, "echo")
+    if not s or not e:
+        raise RuntimeError(f"echo baseline failed: {s_err[-2000:]}")
+    return {"rate_hz": rate, "one_way_us": e["one_way_us"], "round_trip_us": s["round_trip_us"], "lost": s["lost"],
+            "cpu_percent": {"source": s["cpu_percent"], "echo": e["cpu_percent"]}}
+
+
+def _source(ep, rate, duration):
+    session = net.open_session(listen=ep)
+    pub = session.declare_publisher("propvent/bench/ping")
+    sub = session.declare_subscriber("propvent/bench/pong")
+    time.sleep(1.0)  # let the echo connect and declare its subscriber
+    n = int(rate * duration)
+    period = 1e9 / rate
+    t0 = time.monotonic_ns() + 200_000_000
+    rtt, seen = [], set()
+    cpu0 = time.process_time()
+    for i in range(n):
+        due = t0 + int(i * period)
+        wait = (due - time.monotonic_ns()) / 1e9
+        if wait > 0:
+            time.sleep(wait)
+        pub.put(wire.pack({"v": 1, "seq": i, "t_ns": due}))
+        while (s := sub.try_recv()) is not None:
+            m = wire._unpack(s.payload.to_bytes())
+            rtt.append((time.monotonic_ns() - m["t_ns"]) / 1e3)
+            seen.add(m["seq"])
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        s = sub.try_recv()
+        if s is None:
+            time.sleep(0.001)
+            continue
+        m = wire._unpack(s.payload.to_bytes())
+        rtt.append((time.monotonic_ns() - m["t_ns"]) / 1e3)
+        seen.add(m["seq"])
+    cpu = 100.0 * (time.process_time() - cpu0) / max(1e-9, (time.monotonic_ns() - t0) / 1e9)
+    pub.put(b"stop")
+    time.sleep(0.2)
+    session.close()
+    r = np.array(rtt) if rtt else np.array([np.nan])
+    print(json.dumps({"source": {"round_trip_us": {"p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99))},
+                                 "lost": n - len(seen), "cpu_percent": cpu}}), flush=True)
+
+
+def _echo(ep, timeout):
+    session = net.open_session(connect=ep)
+    sub = session.declare_subscriber("propvent/bench/ping")
+    pub = session.declare_publisher("propvent/bench/pong")
+    one_way = []
+    cpu0, t0 = time.process_time(), time.monotonic()
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        s = sub.recv()
+        b = s.payload.to_bytes()
+        if b == b"stop":
+            break
+        now = time.monotonic_ns()
+        pub.put(b)
+        one_way.append((now - wire._unpack(b)["t_ns"]) / 1e3)
+    cpu = 100.0 * (time.process_time() - cpu0) / max(1e-9, time.monotonic() - t0)
+    session.close()
+    r = np.array(one_way) if one_way else np.array([np.nan])
+    print(json.dumps({"echo": {"one_way_us": {"p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99))},
+                               "cpu_percent": cpu}}), flush=True)
+
+
+def markdown(res) -> str:
+    lines = ["# propvent latency benchmark", "",
+             f"Machine: {res['machine']}. Command: `{res['command']}`. Duration {res['duration_s']:g} s per run. "
+             "All latencies from each sample's scheduled time; p50 / p99 in microseconds.", "",
+             "## Bare Zenoh echo (baseline, same run)", "",
+             "| rate Hz | one-way p50 | one-way p99 | round trip p50 | lost |", "|---|---|---|---|---|"]
+    for e in res["echo"]:
+        lines.append(f"| {e['rate_hz']:g} | {e['one_way_us']['p50']:.0f} | {e['one_way_us']['p99']:.0f} | "
+                     f"{e['round_trip_us']['p50']:.0f} | {e['lost']} |")
+    lines += ["", "## Simulator + monitor", "",
+              "| rate Hz | thrusters | to monitor output p50 / p99 | back at plant p50 / p99 | monitor-added p50 vs echo | "
+              "monitor compute us/sample | classifier us | CPU % sim / monitor | lost | missing |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    echo = {e["rate_hz"]: e for e in res["echo"]}
+    for r in res["runs"]:
+        lo, bk = r["latency_to_monitor_output_us"], r["latency_back_at_plant_us"] or {"p50": float("nan"), "p99": float("nan")}
+        added = lo["p50"] - echo[r["rate_hz"]]["one_way_us"]["p50"] if r["rate_hz"] in echo else float("nan")
+        lines.append(f"| {r['rate_hz']:g} | {r['thrusters']} | {lo['p50']:.0f} / {lo['p99']:.0f} | {bk['p50']:.0f} / {bk['p99']:.0f} | "
+                     f"{added:+.0f} | {r['monitor_compute_us_per_sample']:.1f} | {r['stage_us_per_sample']['classifier']:.1f} | "
+                     f"{r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f} | {r['lost']} | {r['missing']} |")
+    lines += ["", "Per-stage monitor cost (us per sample):", "",
+              "| rate Hz | thrusters | " + " | ".join(res["runs"][0]["stage_us_per_sample"]) + " |",
+              "|---|---|" + "---|" * len(res["runs"][0]["stage_us_per_sample"])]
+    for r in res["runs"]:
+        lines.append(f"| {r['rate_hz']:g} | {r['thrusters']} | " + " | ".join(f"{v:.1f}" for v in r["stage_us_per_sample"].values()) + " |")
+    lines += ["", f"**Thrusters at 1 kHz on this machine:** {res['sustained_at_1khz']}", ""]
+    return "\n".join(lines)
+
+
+def sustained(runs) -> str:
+    at1k = [r for r in runs if r["rate_hz"] == 1000]
+    if not at1k:
+        return "not measured (no 1 kHz run)"
+    ok = [r for r in at1k if r["lost"] == 0 and r["missing"] == 0 and (r["cpu_percent"]["monitor"] or 0) < 90]
+    best = max((r["thrusters"] for r in ok), default=0)
+    per = max(r["cpu_percent"]["monitor"] / r["thrusters"] for r in at1k)
+    sim_per = max((r["cpu_percent"]["sim"] or 0) / r["thrusters"] for r in at1k)
+    est = int(90 // max(per, sim_per, 1e-9))
+    return (f"{best} measured without loss (largest tested count that kept monitor CPU < 90 %); "
+            f"~{est} estimated from the busiest process's CPU per thruster "
+            f"(monitor {per:.1f} %, simulator {sim_per:.1f} % of a core per thruster)")
+
+
+def main(a) -> int:
+    rates = [float(r) for r in a.rates.split(",")]
+    counts = [int(k) for k in a.thrusters.split(",")]
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res = {"command": "propvent " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("propvent") else "propvent bench",
+           "machine": f"{os.cpu_count()} cores, {os.uname().machine}, Python {sys.version.split()[0]}",
+           "duration_s": a.duration, "echo": [], "runs": []}
+    for rate in rates:
+        print(f"bench: echo baseline at {rate:g} Hz", flush=True)
+        res["echo"].append(run_echo(rate, a.duration))
+        for k in counts:
+            print(f"bench: simulator + monitor at {rate:g} Hz x {k} thruster(s)", flush=True)
+            try:
+                res["runs"].append(run_pair(rate, k, a.duration, a.model))
+            except RuntimeError as e:
+                print(f"  failed: {e}", file=sys.stderr)
+    res["sustained_at_1khz"] = sustained(res["runs"])
+    (out / "bench.json").write_text(json.dumps(res, indent=1))
+    md = markdown(res)
+    (out / "bench.md").write_text(md)
+    print(md)
+    return 0
+
+
+def add_parser(sub, rt):
+    p = sub.add_parser("bench", help="latency benchmark: simulator + monitor processes vs a bare Zenoh echo")
+    p.add_argument("--rates", default="100,1000,5000")
+    p.add_argument("--thrusters", default="1,4,16")
+    p.add_argument("--duration", type=float, default=20.0, help="seconds per run")
+    p.add_argument("--model", default="default")
+    p.add_argument("--out", default=str(config.ROOT / "reports" / "bench"))
+    p.set_defaults(func=main)
+
+
+if __name__ == "__main__":  # helper processes of the echo baseline
+    from propvent.cli import _pin_cpu
+    _pin_cpu()
+    role = sys.argv[1]
+    if role == "source":
+        _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
+    else:
+        _echo(sys.argv[2], float(sys.argv[3]))

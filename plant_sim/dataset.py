@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from plant_sim.plant import MODES, Condition, Plant
+from plant_sim.plant import MODES, Condition, Plant, condition_seed
 from plant_sim.truth import category, label_states
 
 SIGNAL_COLUMNS = ("seq", "t_sim", "i_a", "i_b", "i_c", "speed_rpm", "mode")
@@ -26,21 +26,22 @@ class TruthSwitching:
     level >= partial) is answered with adverse mode with probability `p_act` (seeded), through the
     monitor's own DebouncedSwitch with its debounce and hold times. configs/plant.toml [dataset]."""
 
-    def __init__(self, n: int, p_act: float, debounce: float, hold: float, seed_seq: np.random.SeedSequence):
+    def __init__(self, conditions, p_act: float, debounce: float, hold: float, seed: int, sea: str):
         from monitor.strategy import DebouncedSwitch
-        self.rng = np.random.default_rng(seed_seq)
+        n = len(conditions)
+        # one generator per condition, so a condition's schedule does not depend on the others beside it
+        self.rngs = [np.random.default_rng(condition_seed(seed, c, sea).spawn(5)[4]) for c in conditions]
         self.switches = [DebouncedSwitch(debounce, hold) for _ in range(n)]
         self.p_act = p_act
         self.prev = np.zeros(n, dtype=int)
         self.act = np.zeros(n, dtype=bool)
 
     def update(self, plant: Plant, t: float, level: np.ndarray):
-        new = (level > 0) & (self.prev == 0)
-        draws = self.rng.random(len(level))
-        self.act = np.where(new, draws < self.p_act, self.act)
-        self.prev = level
         for c, sw in enumerate(self.switches):
+            if level[c] > 0 and self.prev[c] == 0:
+                self.act[c] = self.rngs[c].random() < self.p_act
             plant.set_mode(sw.update(t, bool(level[c] > 0 and self.act[c])), c)
+        self.prev = level.copy()
 
 
 def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, block=None, progress=False,
@@ -54,8 +55,7 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
     switching = ds.get("switching", False) if switching is None else switching
     sw = None
     if switching:
-        sw = TruthSwitching(len(conditions), ds["p_act"], ds["debounce"], ds["hold"],
-                            np.random.SeedSequence([int(seed), 7919, 0 if sea == "regular" else 1]))
+        sw = TruthSwitching(conditions, ds["p_act"], ds["debounce"], ds["hold"], seed, sea)
         block = ds["switch_block"]
     block = block or int(rate)
     parts = []
@@ -88,12 +88,38 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
     return out
 
 
+def _simulate_part(job):
+    params, conditions, duration, rate, sea, seed, switching, progress = job
+    return simulate(params, conditions, duration, rate, sea, seed, progress=progress, switching=switching)
+
+
+def simulate_parallel(params, conditions, duration, rate=1000.0, sea="regular", seed=0, jobs=1, progress=False,
+                      switching=None):
+    """`simulate` with the conditions split over `jobs` processes (still arrays inside each). A
+    condition's samples do not depend on which others run beside it, so the result is the same;
+    the switching schedule's random draws are per condition too (TruthSwitching seeds per condition)."""
+    jobs = max(1, min(int(jobs), len(conditions)))
+    if jobs == 1:
+        return simulate(params, conditions, duration, rate, sea, seed, progress=progress, switching=switching)
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    parts = [conditions[i::jobs] for i in range(jobs)]
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
+        results = list(ex.map(_simulate_part, [(params, p, duration, rate, sea, seed, switching, progress and i == 0)
+                                               for i, p in enumerate(parts)]))
+    by_cond = {}
+    for p, res in zip(parts, results):
+        for c, r in zip(p, res):
+            by_cond[id(c)] = r
+    return [by_cond[id(c)] for c in conditions]
+
+
 def state_shares(state) -> dict:
     return {str(s): float(np.mean(state == s)) for s in (1, 2, 3, 4)}
 
 
 def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1000.0, sea="regular", seed=0,
-                  progress=True) -> dict:
+                  progress=True, jobs=1) -> dict:
     """Simulate and write <out_dir>/cond_XX_<sea>.parquet plus manifest.json; returns the manifest."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -103,7 +129,7 @@ def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    runs = simulate(params, conditions, duration, rate, sea, seed, progress=progress)
+    runs = simulate_parallel(params, conditions, duration, rate, sea, seed, jobs, progress=progress)
     sim_wall = time.perf_counter() - t0
     entries = []
     for c, cols in zip(conditions, runs):
@@ -124,7 +150,24 @@ def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1
     runs_by_sea = existing.get("runs", {}) if existing.get("kind") == "propvent-dataset-dir" else {}
     runs_by_sea[sea] = manifest
     path.write_text(json.dumps({"kind": "propvent-dataset-dir", "runs": runs_by_sea}, indent=1))
+    (out / f"conditions_{sea}.md").write_text(conditions_table(manifest))
     return manifest
+
+
+def conditions_table(manifest: dict) -> str:
+    """Markdown table: each condition's Table 1 inputs, category and share of each state."""
+    lines = [f"{manifest['sea']} seas, {manifest['duration']:g} s per condition at {manifest['rate']:g} Hz, seed "
+             f"{manifest['seed']} (`propvent dataset --sea {manifest['sea']} --duration {manifest['duration']:g}`); "
+             f"simulated at {manifest['realtime_factor']:g}x real time in aggregate", "",
+             "| no | wind m/s | period s | Hs m | application | category | state 1 | state 2 | state 3 | state 4 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for e in manifest["conditions"]:
+        sh = e["state_share"]
+        lines.append(f"| {e['no']} | {e['wind']:g} | {e['period']:g} | {e['hs']:g} | {e['application']} | {e['category']} | "
+                     + " | ".join(f"{sh[k]:.3f}" for k in "1234") + " |")
+    cats = [e["category"] for e in manifest["conditions"]]
+    lines += ["", "Categories: " + ", ".join(f"{c}: {cats.count(c)} conditions" for c in (1, 2, 3)), ""]
+    return "\n".join(lines)
 
 
 def read_condition(path) -> dict:

@@ -181,6 +181,7 @@ class Plant:
         ripple, Z = prop["blade_ripple"], prop["Z"]
         eTm = np.exp(-dt / Tm)
         Kp, Ki = self.Kp, self.Ki
+        inv_band = 1.0 / ((os1 - os0) * self.omega_ref)
 
         out = {k: np.empty((n_c, m)) for k in ("Q_m", "Q_p", "T_p", "omega", "u", "lam", "theta", "Q_c")}
         u, omega, Qm, integ, lam, P_ref, theta = self.u, self.omega, self.Q_m, self.integ, self.lam, self.P_ref, self.theta
@@ -205,9 +206,9 @@ class Plant:
             # controllers
             e = w_ref - omega
             Qc_n = Kp * e + integ
-            limiter = np.clip((os1 * w_ref - omega) / ((os1 - os0) * w_ref), 0.0, 1.0)
+            limiter = np.minimum(np.maximum((os1 * w_ref - omega) * inv_band, 0.0), 1.0)
             Qc_a = P_ref / np.maximum(omega, 0.1 * w_ref) * limiter
-            Qc = np.clip((1 - lam) * Qc_n + lam * Qc_a, -Qlim, Qlim)
+            Qc = np.minimum(np.maximum(Qc_n + lam * (Qc_a - Qc_n), -Qlim), Qlim)
             # plant
             Qm = Qc + (Qm - Qc) * eTm                                    # eq. (1)
             omega = omega + dt * ph.shaft_acceleration(Qm, Qp, omega, Is, kw)   # eq. (2)
@@ -216,9 +217,9 @@ class Plant:
             u = u + dt * ph.surge_acceleration(X_H, npr * (1 - td) * Tp, X_A, X_W[:, j], 0.0, 0.0, self.m, self.m11)  # eq. (4)
             theta = theta + dt * omega
             # controller states: PI integral with anti-windup, tracking the applied torque in adverse mode
-            integ = np.where(target > 0, Qc - Kp * e, np.clip(integ + Ki * e * dt, -Qlim, Qlim))
+            integ = np.where(target > 0, Qc - Kp * e, np.minimum(np.maximum(integ + Ki * dt * e, -Qlim), Qlim))
             P_ref = np.where(target > 0, P_ref, P_ref + a_pref * (Qm * omega - P_ref))
-            lam = np.clip(lam + np.where(target > lam, a_ramp, np.where(target < lam, -a_ramp, 0.0)), 0.0, 1.0)
+            lam = np.minimum(np.maximum(lam + a_ramp * np.sign(target - lam), 0.0), 1.0)  # target is 0 or 1
             out["Q_m"][:, j], out["Q_p"][:, j], out["T_p"][:, j] = Qm, Qp, Tp
             out["omega"][:, j], out["u"][:, j], out["lam"][:, j], out["theta"][:, j], out["Q_c"][:, j] = omega, u, lam, theta, Qc
         self.u, self.omega, self.Q_m, self.integ, self.lam, self.P_ref, self.theta = u, omega, Qm, integ, lam, P_ref, theta

@@ -16,7 +16,7 @@ import numpy as np
 
 from plant_sim.plant import MODES, Plant
 from plant_sim.truth import StateLabeler
-from propvent import net, wire
+from propvent import config, net, wire
 
 log = logging.getLogger("propvent.sim")
 
@@ -28,7 +28,7 @@ class RealtimePlant:
 
     def __init__(self, params, condition, sea="regular", seed=0, rate=1000.0, batch=1, vessel="fantasy",
                  thruster="pod1", prefix="propvent", zenoh_config=None, listen=None, connect=None,
-                 max_command_age=1.0, thrusters=1, watch_state=False):
+                 max_command_age=1.0, thrusters=1, watch_state=False, truth_every=10):
         self.k = int(thrusters)
         self.names = [thruster] if self.k == 1 else [f"{thruster.rstrip('0123456789')}{i + 1}" for i in range(self.k)]
         self.plant = Plant(params, [condition] * self.k, sea, seed, rate)
@@ -45,6 +45,8 @@ class RealtimePlant:
         self.cmd_back_us: list[float] = []
         self.tokens = [self.session.liveliness().declare_token(k["alive"] + "/plant") for k in self.keys]
         self.labelers = [StateLabeler() for _ in self.keys]
+        self.truth_every = max(1, int(truth_every))   # truth is not latency-critical: batch it
+        self.truth_buf: list[list] = [[] for _ in self.keys]
         self.stats = {"thrusters": self.k, "samples": 0, "messages": 0, "commands_applied": 0, "commands_rejected": 0,
                       "mode_changes": 0, "late_over_period": 0}
         self.last_cmd_seq = [-1] * self.k
@@ -125,7 +127,11 @@ class RealtimePlant:
                 self.pub_motor[k].put(wire.encode_samples(samples))
                 if k == 0:
                     sent = time.monotonic_ns()
-                self.pub_truth[k].put(wire.pack(truths[0]) if len(truths) == 1 else wire.pack({"v": wire.VERSION, "batch": truths}))
+                buf = self.truth_buf[k]
+                buf.extend(truths)
+                if (i + m) % self.truth_every < m or (total is not None and i + m >= total):
+                    self.pub_truth[k].put(wire.pack({"v": wire.VERSION, "batch": buf}))
+                    buf.clear()
             late = (sent - due) / 1e3
             self.lateness_us.append(late)
             if late > period_ns / 1e3:
@@ -160,7 +166,7 @@ def main(args, params, condition):
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
     rt = RealtimePlant(params, condition, args.sea, args.seed, args.rate, args.batch, args.vessel, args.thruster,
                        args.prefix, args.zenoh_config, args.listen, args.connect, args.max_command_age,
-                       args.thrusters, args.watch_state)
+                       args.thrusters, args.watch_state, config.load("runtime.toml")["publisher"]["truth_every"])
     signal.signal(signal.SIGINT, rt.stop)
     signal.signal(signal.SIGTERM, rt.stop)
     log.info("publishing %s at %g Hz (batch %d), condition %s, %s sea, seed %d", rt.keys[0]["motor"], args.rate,

@@ -42,7 +42,7 @@ def cmd_dataset(a):
     from propvent import config
     conds = config.parse_conditions(a.conditions)
     for sea in (("regular", "irregular") if a.sea == "both" else (a.sea,)):
-        m = write_dataset(a.out, config.plant_params(), conds, a.duration, a.rate, sea, a.seed)
+        m = write_dataset(a.out, config.plant_params(), conds, a.duration, a.rate, sea, a.seed, jobs=a.jobs)
         print(f"{sea}: wrote {len(conds)} conditions x {a.duration:g} s at {a.rate:g} Hz to {a.out} "
               f"(simulated {m['realtime_factor']:.0f}x real time in {m['simulate_wall_s']:.1f} s)")
         for e in m["conditions"]:
@@ -82,11 +82,13 @@ def build_parser(argv=None):
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--sea", choices=("regular", "irregular", "both"), default="regular")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--jobs", type=int, default=2, help="processes the conditions are split over (same samples)")
     p.set_defaults(func=cmd_dataset)
 
     p = sub.add_parser("bench-plant", help="batch simulator speed (all conditions, no I/O)")
     p.add_argument("--duration", type=float, default=600.0)
     p.add_argument("--rate", type=float, default=1000.0)
+    p.add_argument("--jobs", type=int, default=2, help="processes the conditions are split over")
     _sea(p)
     p.set_defaults(func=cmd_bench_plant)
 
@@ -111,6 +113,8 @@ EXTRA: dict[str, tuple[str, str]] = {
     "monitor": ("monitor.live", "live monitor: classify every sample, switch, log to Rerun"),
     "demo": ("propvent.demo", "plant + monitor over Zenoh in closed loop, Rerun recording, summary"),
     "bench": ("propvent.bench", "latency benchmark: simulator + monitor processes vs a bare Zenoh echo"),
+    "evaluate": ("training.evaluate", "paper tables, honest splits, LOCO, any sea state"),
+    "control-eval": ("training.control_eval", "closed-loop comparison of switching strategies on the batch plant"),
 }
 
 

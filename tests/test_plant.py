@@ -107,3 +107,13 @@ def test_dataset_command_writes_parquet_and_manifest(tmp_path):
 def test_missing_dataset_file_names_the_fix(tmp_path):
     with pytest.raises(FileNotFoundError, match="propvent dataset"):
         read_condition(tmp_path / "nope.parquet")
+
+
+def test_parallel_generation_gives_the_same_samples():
+    from plant_sim.dataset import simulate_parallel
+    conds = config.parse_conditions("3,13,20")
+    one = simulate(P, conds, 6.0, seed=9)
+    two = simulate_parallel(P, conds, 6.0, seed=9, jobs=2)
+    for a, b in zip(one, two):
+        np.testing.assert_array_equal(a["i_a"], b["i_a"])
+        np.testing.assert_array_equal(a["mode"], b["mode"])

@@ -12,6 +12,7 @@ configuration with the lowest *validation* fitness over all tuning runs.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -103,7 +104,8 @@ def tune_main(a):
     t0 = time.perf_counter()
     records = [baseline_record(seas, a.split, a.fitness, s, nthread) for s in seeds]
     from tqdm import tqdm
-    with ProcessPoolExecutor(max_workers=jobs) as ex:
+    # spawn, not fork: a forked child of a process whose OpenMP (XGBoost) threads already ran deadlocks
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
         for rec in tqdm(ex.map(_run_one, work), total=len(work), desc="tuning runs", unit="run"):
             records.append(rec)
             tqdm.write(f"  {rec['optimizer']:>6} seed {rec['seed']}: validation {rec['best_validation']:.4f}, "

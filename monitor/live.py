@@ -27,6 +27,9 @@ from propvent import config, net, wire
 log = logging.getLogger("propvent.monitor")
 STAGES = ("decode", "features", "classifier", "strategy", "publish", "logging")
 LOG_BATCH = 100  # samples per Recorder.log_rows call
+LOG_COLUMNS = ("seq", "sim_time", "signals/i_a", "signals/i_b", "signals/i_c", "signals/speed_rpm", "features/omega",
+               "features/domega", "features/i_rms_raw", "features/i_rms", "features/di_rms", "state/p/1", "state/p/2",
+               "state/p/3", "state/p/4", "state/predicted", "commands/mode", "latency/end_to_end_us")
 
 
 class Monitor:
@@ -58,8 +61,8 @@ class Monitor:
         self.truth_level: dict[int, int] = {}
         self.switch_on: list[int] = []          # seqs where adverse was commanded
         self.switch_off: list[int] = []
-        self._buf = {k: [] for k in ("seq", "t", "i_a", "i_b", "i_c", "speed_rpm", "omega", "domega", "i_rms_raw",
-                                     "i_rms", "di_rms", "p1", "p2", "p3", "p4", "state", "mode", "latency_us")}
+        self._buf = np.empty((LOG_BATCH, len(LOG_COLUMNS)))  # one row per sample, flushed to Rerun in batches
+        self._nbuf = 0
         self._tbuf = {"seq": [], "t": [], "state": [], "level": [], "beta_T": []}
         self._warned = 0
 
@@ -130,13 +133,10 @@ class Monitor:
         self.modes[seq] = mode
         self.counts["samples"] += 1
         if self.recorder is not None:
-            b = self._buf
-            for k, v in (("seq", seq), ("t", s["t_sim"]), ("i_a", i_abc[0]), ("i_b", i_abc[1]), ("i_c", i_abc[2]),
-                         ("speed_rpm", rpm), ("omega", w), ("domega", dw), ("i_rms_raw", self.pipeline.last_rms),
-                         ("i_rms", i), ("di_rms", di), ("p1", p[0]), ("p2", p[1]), ("p3", p[2]), ("p4", p[3]),
-                         ("state", state), ("mode", 1.0 if mode == "adverse" else 0.0), ("latency_us", lat)):
-                b[k].append(v)
-            if len(b["seq"]) >= LOG_BATCH:
+            self._buf[self._nbuf] = (seq, s["t_sim"], i_abc[0], i_abc[1], i_abc[2], rpm, w, dw, self.pipeline.last_rms,
+                                     i, di, p[0], p[1], p[2], p[3], state, 1.0 if mode == "adverse" else 0.0, lat)
+            self._nbuf += 1
+            if self._nbuf == LOG_BATCH:
                 self.flush_log()
         tf = time.perf_counter_ns()
         for k, d in (("features", tb - ta), ("classifier", tc - tb), ("strategy", td - tc), ("publish", te - td),
@@ -144,17 +144,12 @@ class Monitor:
             self.stage_ns[k] += d
 
     def flush_log(self):
-        b = self._buf
-        if self.recorder is None or not b["seq"]:
+        if self.recorder is None:
             return
-        cols = {"signals/i_a": b["i_a"], "signals/i_b": b["i_b"], "signals/i_c": b["i_c"], "signals/speed_rpm": b["speed_rpm"],
-                "features/omega": b["omega"], "features/domega": b["domega"], "features/i_rms_raw": b["i_rms_raw"],
-                "features/i_rms": b["i_rms"], "features/di_rms": b["di_rms"],
-                "state/p/1": b["p1"], "state/p/2": b["p2"], "state/p/3": b["p3"], "state/p/4": b["p4"],
-                "state/predicted": b["state"], "commands/mode": b["mode"], "latency/end_to_end_us": b["latency_us"]}
-        self.recorder.log_rows(b["seq"], b["t"], {k: np.asarray(v, float) for k, v in cols.items()})
-        for v in b.values():
-            v.clear()
+        if self._nbuf:
+            b = self._buf[:self._nbuf]
+            self.recorder.log_rows(b[:, 0].astype(np.int64), b[:, 1], {k: b[:, j] for j, k in enumerate(LOG_COLUMNS) if j >= 2})
+            self._nbuf = 0
         t = self._tbuf
         if t["seq"]:
             self.recorder.log_rows(t["seq"], t["t"], {"state/truth": np.asarray(t["state"], float),

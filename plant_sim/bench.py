@@ -19,3 +19,54 @@ def main(a):
            "target": ">= 320x (32 x 600 s in <= 60 s)", "cpus": os.cpu_count(), "jobs": a.jobs}
     print(json.dumps(res))
     return 0
+
+
+def soak_main(a):
+    """`propvent bench-publisher`: the real-time publisher as its own process for --duration s at
+    --rate, received by a plain Zenoh subscriber here: sequence gaps, rate held, lateness."""
+    import subprocess
+    import sys
+
+    from propvent import net, wire
+    ep = f"tcp/127.0.0.1:{net.free_port()}"
+    sim = subprocess.Popen([sys.executable, "-m", "propvent.cli", "sim", "--condition", a.condition, "--rate", str(a.rate),
+                            "--duration", str(a.duration), "--listen", ep], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    session = net.open_session(connect=ep)
+    sub = session.declare_subscriber(wire.key("propvent", "fantasy", "pod1", "motor"))
+    truth = session.declare_subscriber(wire.key("propvent", "fantasy", "pod1", "truth"))
+    first = last = None
+    gaps = lost = n = 0
+    t_first = t_last = None
+    while True:
+        s = sub.try_recv()
+        if s is None and sim.poll() is not None:
+            time.sleep(0.2)
+            if (s := sub.try_recv()) is None:
+                break
+        while truth.try_recv() is not None:  # drain: an undrained channel blocks the session
+            pass
+        if s is None:
+            time.sleep(0.0005)
+            continue
+        for smp in wire.decode_samples(s.payload.to_bytes()):
+            seq = smp["seq"]
+            if last is not None and seq != last + 1:
+                gaps += 1
+                lost += max(0, seq - last - 1)
+            if first is None:
+                first, t_first = seq, time.monotonic()
+            last, t_last = seq, time.monotonic()
+            n += 1
+    out, err = sim.communicate()
+    sub.undeclare()
+    truth.undeclare()
+    session.close()
+    stats = json.loads(out.strip().splitlines()[-1])["sim"]
+    res = {"rate_hz": a.rate, "duration_s": a.duration, "published": stats["samples"], "received": n,
+           "first_seq": first, "last_seq": last, "gaps": gaps, "lost": lost,
+           "received_rate_hz": round((n - 1) / (t_last - t_first), 2) if n > 1 else None,
+           "lateness_us": {k: stats[f"lateness_us_{k}"] for k in ("p50", "p99", "max")},
+           "late_over_one_period": stats["late_over_period"], "sim_cpu_percent": round(stats["cpu_percent"], 1)}
+    print(json.dumps(res))
+    return 0 if gaps == 0 else 1

@@ -62,7 +62,9 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=total / rate, unit="sim-s", desc=f"{sea} x{len(conditions)}", leave=False)
+        bar = tqdm(total=int(round(total / rate)), unit="sim-s", desc=f"{sea} x{len(conditions)}", leave=False,
+                   mininterval=2.0)
+        shown = 0
     done = 0
     while done < total:
         m = min(block, total - done)
@@ -70,8 +72,9 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
         done += m
         if sw is not None:
             sw.update(plant, done / rate, parts[-1]["level"][:, -1])
-        if bar is not None:
-            bar.update(m / rate)
+        if bar is not None and int(done / rate) > shown:
+            bar.update(int(done / rate) - shown)
+            shown = int(done / rate)
     if bar is not None:
         bar.close()
     out = []

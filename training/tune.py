@@ -106,7 +106,7 @@ def tune_main(a):
     from tqdm import tqdm
     # spawn, not fork: a forked child of a process whose OpenMP (XGBoost) threads already ran deadlocks
     with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
-        for rec in tqdm(ex.map(_run_one, work), total=len(work), desc="tuning runs", unit="run"):
+        for rec in tqdm(ex.map(_run_one, work), total=len(work), desc="tuning runs", unit="run", mininterval=5.0):
             records.append(rec)
             tqdm.write(f"  {rec['optimizer']:>6} seed {rec['seed']}: validation {rec['best_validation']:.4f}, "
                        f"verification accuracy {rec['verification']['accuracy']:.4f} ({rec['wall_s']:.0f} s)")

@@ -46,6 +46,17 @@ def prepare(seas, split: str, cfg=None):
     return rows, train_rows, tr, va, verif, info
 
 
+def _die_with_parent():
+    """Worker initializer: on Linux, end this worker when the tuning process dies (kill, Ctrl-C), so
+    no orphan keeps writing trials into the study."""
+    try:
+        import ctypes
+        import signal
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _run_one(job):
     """One optimiser run (a worker process): returns its record for reports/tuning.json."""
     name, seed, seas, split, fit_kind, budget, storage, nthread = job
@@ -102,20 +113,26 @@ def tune_main(a):
           f"{jobs} workers x {nthread} threads", flush=True)
     work = [(o, s, seas, a.split, a.fitness, budget, a.storage, nthread) for s in seeds for o in optimizers]
     t0 = time.perf_counter()
-    records = [baseline_record(seas, a.split, a.fitness, s, nthread) for s in seeds]
-    from tqdm import tqdm
-    # spawn, not fork: a forked child of a process whose OpenMP (XGBoost) threads already ran deadlocks
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
-        for rec in tqdm(ex.map(_run_one, work), total=len(work), desc="tuning runs", unit="run", mininterval=5.0):
-            records.append(rec)
-            tqdm.write(f"  {rec['optimizer']:>6} seed {rec['seed']}: validation {rec['best_validation']:.4f}, "
-                       f"verification accuracy {rec['verification']['accuracy']:.4f} ({rec['wall_s']:.0f} s)")
-    out = {"seas": seas, "split": a.split, "fitness": a.fitness, "budget": budget, "seeds": seeds,
-           "verification_conditions": verif, "wall_s": round(time.perf_counter() - t0, 1), "jobs": jobs,
-           "nthread": nthread, "runs": records}
     path = Path(a.out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=1))
+    out = {"seas": seas, "split": a.split, "fitness": a.fitness, "budget": budget, "seeds": seeds,
+           "verification_conditions": verif, "jobs": jobs, "nthread": nthread, "complete": False,
+           "runs": [baseline_record(seas, a.split, a.fitness, s, nthread) for s in seeds]}
+
+    def save():  # after every run, so a partial result is readable and a killed run resumes from its studies
+        out["wall_s"] = round(time.perf_counter() - t0, 1)
+        path.write_text(json.dumps(out, indent=1))
+    from tqdm import tqdm
+    # spawn, not fork: a forked child of a process whose OpenMP (XGBoost) threads already ran deadlocks
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_die_with_parent) as ex:
+        for rec in tqdm(ex.map(_run_one, work), total=len(work), desc="tuning runs", unit="run", mininterval=5.0):
+            out["runs"].append(rec)
+            save()
+            tqdm.write(f"  {rec['optimizer']:>6} seed {rec['seed']}: validation {rec['best_validation']:.4f}, "
+                       f"verification accuracy {rec['verification']['accuracy']:.4f} ({rec['wall_s']:.0f} s)")
+    out["complete"] = True
+    save()
     print(f"wrote {path} ({out['wall_s']:.0f} s)")
     return 0
 

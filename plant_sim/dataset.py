@@ -26,7 +26,8 @@ class TruthSwitching:
     level >= partial) is answered with adverse mode with probability `p_act` (seeded), through the
     monitor's own DebouncedSwitch with its debounce and hold times. configs/plant.toml [dataset]."""
 
-    def __init__(self, conditions, p_act: float, debounce: float, hold: float, seed: int, sea: str):
+    def __init__(self, conditions, p_act: float, debounce: float, hold: float, seed: int, sea: str,
+                 false_rate: float = 0.0, block_s: float = 0.01):
         from monitor.strategy import DebouncedSwitch
         n = len(conditions)
         # one generator per condition, so a condition's schedule does not depend on the others beside it
@@ -35,12 +36,17 @@ class TruthSwitching:
         self.p_act = p_act
         self.prev = np.zeros(n, dtype=int)
         self.act = np.zeros(n, dtype=bool)
+        self.p_false = false_rate * block_s   # chance per block of a false trigger outside ventilation
+        self.false_until = np.zeros(n)
 
     def update(self, plant: Plant, t: float, level: np.ndarray):
         for c, sw in enumerate(self.switches):
             if level[c] > 0 and self.prev[c] == 0:
                 self.act[c] = self.rngs[c].random() < self.p_act
-            plant.set_mode(sw.update(t, bool(level[c] > 0 and self.act[c])), c)
+            if level[c] == 0 and self.rngs[c].random() < self.p_false:
+                self.false_until[c] = t + sw.debounce + 0.1   # a monitor's false alarm: adverse without ventilation
+            trigger = (level[c] > 0 and self.act[c]) or t < self.false_until[c]
+            plant.set_mode(sw.update(t, bool(trigger)), c)
         self.prev = level.copy()
 
 
@@ -55,7 +61,8 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
     switching = ds.get("switching", False) if switching is None else switching
     sw = None
     if switching:
-        sw = TruthSwitching(conditions, ds["p_act"], ds["debounce"], ds["hold"], seed, sea)
+        sw = TruthSwitching(conditions, ds["p_act"], ds["debounce"], ds["hold"], seed, sea,
+                            ds.get("false_switch_rate", 0.0), ds["switch_block"] / rate)
         block = ds["switch_block"]
     block = block or int(rate)
     parts = []

@@ -217,7 +217,10 @@ class Plant:
             u = u + dt * ph.surge_acceleration(X_H, npr * (1 - td) * Tp, X_A, X_W[:, j], 0.0, 0.0, self.m, self.m11)  # eq. (4)
             theta = theta + dt * omega
             # controller states: PI integral with anti-windup, tracking the applied torque in adverse mode
-            integ = np.where(target > 0, Qc - Kp * e, np.minimum(np.maximum(integ + Ki * dt * e, -Qlim), Qlim))
+            # (tracking starts only once adverse mode is fully active, so the switch-on ramp is a true
+            # linear blend over transition_time; the return to normal starts from the applied torque)
+            integ = np.where((target > 0) & (lam >= 1.0), Qc - Kp * e,
+                             np.minimum(np.maximum(integ + Ki * dt * e, -Qlim), Qlim))
             P_ref = np.where(target > 0, P_ref, P_ref + a_pref * (Qm * omega - P_ref))
             lam = np.minimum(np.maximum(lam + a_ramp * np.sign(target - lam), 0.0), 1.0)  # target is 0 or 1
             out["Q_m"][:, j], out["Q_p"][:, j], out["T_p"][:, j] = Qm, Qp, Tp

@@ -93,13 +93,15 @@ class SeaResponse:
         pitch [rad], heave velocity w [m/s], pitch rate q [rad/s], surge wave force X_W (eqs. 7-8) [N],
         wave part of the propeller inflow (eq. 11) [m/s] and submergence h [m]."""
         psi = self.we * np.asarray(t, dtype=float)[..., None] + self.phi
-        e = np.exp(1j * psi)
-        heave = (e @ self.heave_c).real
-        pitch = (e @ self.pitch_c).real
-        w = (e @ (1j * self.we * self.heave_c)).real
-        q = (e @ (1j * self.we * self.pitch_c)).real
-        zeta_p = np.cos(psi + self.kx_p) @ self.zeta_amp
-        X_W = np.sin(psi) @ self.x1_amp + self.drift
-        va_wave = np.cos(psi + self.kx_p) @ self.orbital_amp
+        c, s_ = np.cos(psi), np.sin(psi)
+        cx = np.cos(psi + self.kx_p)
+
+        def re(coef):  # Re sum_j coef_j e^{i psi_j}, summed explicitly (no multi-threaded BLAS for small products)
+            return (c * coef.real - s_ * coef.imag).sum(axis=-1)
+        heave, pitch = re(self.heave_c), re(self.pitch_c)
+        w, q = re(1j * self.we * self.heave_c), re(1j * self.we * self.pitch_c)
+        zeta_p = (cx * self.zeta_amp).sum(axis=-1)
+        X_W = (s_ * self.x1_amp).sum(axis=-1) + self.drift
+        va_wave = (cx * self.orbital_amp).sum(axis=-1)
         h = ph.propeller_submergence(self.h0, zeta_p, heave, pitch, self.x_p)
         return dict(zeta_p=zeta_p, heave=heave, pitch=pitch, w=w, q=q, X_W=X_W, va_wave=va_wave, h=h)

@@ -117,3 +117,19 @@ def test_parallel_generation_gives_the_same_samples():
     for a, b in zip(one, two):
         np.testing.assert_array_equal(a["i_a"], b["i_a"])
         np.testing.assert_array_equal(a["mode"], b["mode"])
+
+
+def test_switch_ramps_over_the_transition_time_and_back():
+    pl = Plant(P, config.parse_conditions("3"), "regular", seed=0)
+    pl.step(2000)
+    pl.set_mode("adverse")
+    on = pl.step(2000)
+    n_ramp = int(P["control"]["transition_time"] * pl.rate)
+    np.testing.assert_allclose(on["lam"][0, n_ramp // 2 - 1], 0.5, atol=2e-3)
+    assert on["lam"][0, n_ramp - 2] < 1.0 and on["lam"][0, n_ramp + 1] == 1.0
+    pl.set_mode("normal")
+    off = pl.step(2000)
+    np.testing.assert_allclose(off["lam"][0, n_ramp // 2 - 1], 0.5, atol=2e-3)
+    # bumpless: the commanded torque has no step at either switch
+    jump = np.abs(np.diff(np.concatenate([on["Q_c"][0], off["Q_c"][0]])))
+    assert jump.max() < 0.02 * pl.Q_rated

@@ -1,0 +1,157 @@
+"""training.control_eval: metric definitions on hand-made series, a short closed loop with a small
+real model trained here, and the CLI writing both report files."""
+import argparse
+import json
+
+import numpy as np
+import pytest
+
+from training import control_eval as ce
+
+RATE = 10.0  # hand-made series: 10 samples per second, so one sample = 0.1 s
+
+#                0  1  2  3  4  5  6  7  8  9 10 11 12 13 14 15 16 17 18 19
+LEVEL = np.array([0, 0, 1, 1, 2, 2, 1, 0, 0, 1, 1, 0, 0, 1, 2, 2, 0, 1, 2, 0])
+MODE = np.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 1, 1, 0, 0, 0, 1, 1, 0, 0, 0])
+# full-ventilation events (4,6) (14,16) (18,19); ventilation episodes (2,7) (9,11) (13,16) (17,19);
+# adverse episodes (3,8) with full, (10,12) without, (15,17) with full (sample 15)
+
+
+def test_runs_and_episodes():
+    s, e = ce.runs([0, 1, 1, 0, 1])
+    assert s.tolist() == [1, 4] and e.tolist() == [3, 5]
+    assert ce.full_events(LEVEL) == [(4, 6), (14, 16), (18, 19)]
+    assert ce.adverse_episodes(MODE) == [(3, 8), (10, 12), (15, 17)]
+    assert ce.switch_onsets(MODE).tolist() == [3, 10, 15]
+    assert ce.switch_onsets(MODE, start=4).tolist() == [10, 15]
+    assert ce.switch_onsets([1, 1, 0]).tolist() == [0]
+
+
+def test_ineffective_missed_late():
+    assert ce.ineffective_switches(MODE, LEVEL) == 1          # (10,12) sees no level 2
+    assert ce.ineffective_switches(MODE, LEVEL, start=11) == 0
+    assert ce.missed_events(LEVEL, MODE) == 1                  # (18,19): never adverse during it
+    lam = np.zeros(len(LEVEL))
+    assert ce.late_events(LEVEL, lam) == 3                     # lam < 1 at every onset
+    lam[4] = 1.0                                               # adverse fully active at the first onset
+    assert ce.late_events(LEVEL, lam) == 2
+    lam[14] = 1.0 - 1e-12                                      # float noise below 1 is "fully active"
+    assert ce.late_events(LEVEL, lam) == 1
+    assert ce.late_events(LEVEL, lam, start=15) == 1           # only the event at 18 counts
+
+
+def test_lead_lag_prearmed():
+    ll = ce.lead_lag(MODE, LEVEL, RATE)
+    assert ll["lead"] == [pytest.approx(0.1)]    # switch at 3, onset at 4, same ventilation episode (2,7)
+    assert ll["lag"] == [pytest.approx(0.1)]     # onset at 14 in normal mode, switch at 15 during the event
+    assert ll["prearmed"] == 0
+    # adverse held over two ventilation episodes: the second event is pre-armed, no lead time
+    level = np.array([1, 2, 0, 0, 1, 1, 2, 0])
+    mode = np.ones(8, int)
+    ll = ce.lead_lag(mode, level, RATE)
+    assert ll["lead"] == [pytest.approx(0.1)] and ll["prearmed"] == 1
+    # switch exactly at the onset: lead 0
+    assert ce.lead_lag([0, 0, 1, 1], [0, 1, 2, 0], RATE)["lead"] == [0.0]
+
+
+def test_continuous_metrics_and_condition_metrics():
+    sd, ptp = ce.power_fluctuation(np.array([1.0, 3.0]) * 1e6, 10e6)
+    assert sd == pytest.approx(10.0) and ptp == pytest.approx(20.0)
+    assert ce.overshoot_pct([50.0, 55.0, 49.0], 50.0) == pytest.approx(10.0)
+    n = len(LEVEL)
+    lam = np.clip(np.cumsum(MODE) / 3.0, 0, 1)
+    m = ce.condition_metrics(MODE, lam, LEVEL, np.full(n, 2e6), np.full(n, 50.0), np.full(n, 2e5),
+                             rate=RATE, P_rated=10e6, ref_rpm=50.0)
+    assert (m["switches"], m["ineffective"], m["full_events"], m["missed"]) == (3, 1, 3, 1)
+    assert m["median_lead_s"] == pytest.approx(0.1) and m["median_lag_s"] == pytest.approx(0.1)
+    assert m["power_sd_pct"] == 0.0 and m["overshoot_pct"] == 0.0 and m["thrust_kN"] == pytest.approx(200.0)
+    assert m["power_mean_pct"] == pytest.approx(20.0)
+
+
+def test_aggregate_and_targets():
+    base = dict(ce.condition_metrics(MODE, np.zeros(len(LEVEL)), LEVEL, np.full(20, 1e6), np.full(20, 50.0),
+                                     np.full(20, 1e5), rate=RATE, P_rated=10e6, ref_rpm=50.0))
+    rs = []
+    for strat, ineff, missed, sd in (("never", 0, 3, 3.0), ("identify", 10, 0, 1.0), ("predict", 1, 0, 2.0)):
+        r = dict(base, strategy=strat, sea="regular", seed=0, condition=3, ineffective=ineff, missed=missed,
+                 power_sd_pct=sd)
+        if strat == "never":
+            r.update(switches=0, lead_s=[], lag_s=[])
+        rs.append(r)
+    summ = ce.summarise(rs)
+    assert summ["regular"]["all"]["identify"]["ineffective"] == 10
+    t = {x["key"]: x for x in ce.targets(summ["regular"])}
+    assert t["ineffective"]["reached"] and t["ineffective"]["reduction"] == pytest.approx(0.9)
+    assert t["missed"]["reached"]
+    assert t["power_sd"]["reached"] and t["power_sd"]["reduction"] == pytest.approx(1 / 3)
+    md = ce.render_markdown(summ, dict(conditions="3", seeds=[0], duration=30.0, warmup=5.0, rate=1000.0, block=10,
+                                       model="m.ubj", wall_s=1.0))
+    assert "## regular sea" in md and "| predict |" in md and "**reached**" in md
+
+
+# --- closed loop with a small real model (tests/conftest.py small_model: conditions 3 and 13) -----
+
+@pytest.fixture(scope="module")
+def closed_loop(small_model):
+    from propvent import config
+    conds = config.parse_conditions("3,13")
+    out = {}
+    level = None
+    for s in ("never", "oracle", "predict"):
+        rs = ce.run_closed_loop(s, conds, "regular", 0, 25.0, small_model, keep_series=True, true_level=level)
+        if s == "never":
+            level = np.stack([r["series"]["level"] for r in rs])
+        out[s] = rs
+    return out
+
+
+def test_never_has_no_switches(closed_loop):
+    for r in closed_loop["never"]:
+        assert r["switches"] == 0 and r["ineffective"] == 0 and r["adverse_share"] == 0.0
+        assert r["missed"] == r["full_events"] == r["late"]     # never: every full event is missed and late
+    r3, r13 = closed_loop["never"]
+    assert r3["condition"] == 3 and r3["full_events"] > 0      # category 1 in the regular sea
+    assert r13["full_events"] == 0
+
+
+def test_oracle_misses_nothing_and_switches_at_block_boundaries(closed_loop):
+    for r in closed_loop["oracle"]:
+        assert r["missed"] == 0
+        on = ce.switch_onsets(r["series"]["mode"])
+        assert np.all(on % 10 == 0)                             # commands take effect at 10-sample block starts
+    r3 = closed_loop["oracle"][0]
+    assert r3["switches"] > 0 and r3["ineffective"] == 0 and r3["median_lead_s"] > 0
+    # ventilation is exogenous: the same level series in every closed loop
+    for a, b in zip(closed_loop["never"], closed_loop["predict"]):
+        np.testing.assert_array_equal(a["series"]["level"], b["series"]["level"])
+
+
+def test_predict_runs_the_classifier(closed_loop):
+    r3, r13 = closed_loop["predict"]
+    ps = r3["series"]["pred_state"]
+    assert np.all(ps[:5000] == 0)                               # warm-up: pipelines only, no classification
+    assert set(np.unique(ps[5000:])) <= {1, 2, 3, 4}
+    assert np.all(r3["series"]["mode"][:5000] == 0)
+    assert r13["switches"] == 0                                 # category 3: nothing to switch for
+    assert r3["switches"] > 0
+
+
+def test_cli_writes_reports(small_model, tmp_path):
+    from propvent import cli
+    out = tmp_path / "reports"
+    argv = ["control-eval", "--conditions", "3", "--sea", "regular", "--seeds", "0", "--duration", "10",
+            "--strategies", "never,predict,oracle", "--model", str(small_model), "--out", str(out), "--jobs", "1",
+            "--quiet"]
+    if "control-eval" in cli.EXTRA:
+        from conftest import run_propvent
+        run_propvent(*argv)
+    else:   # not registered in propvent/cli.py (yet): the same entry point through argparse
+        ap = argparse.ArgumentParser()
+        ce.add_parser(ap.add_subparsers(dest="cmd"), None)
+        args = ap.parse_args(argv)
+        assert args.func(args) == 0
+    doc = json.loads((out / "control_eval.json").read_text())
+    assert {r["strategy"] for r in doc["runs"]} == {"never", "predict", "oracle"}
+    assert doc["summary"]["regular"]["all"]["never"]["switches"] == 0
+    md = (out / "control_eval.md").read_text()
+    assert "## regular sea" in md and "Targets:" in md

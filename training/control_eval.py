@@ -1,0 +1,685 @@
+"""Closed-loop evaluation of the switching strategies: does switching to the adverse-sea controller
+when the monitor says so actually help, and does predicting full ventilation (the paper's idea)
+switch less often in vain than switching on any ventilation?
+
+Loop (`run_closed_loop`): one batch `Plant` steps all n conditions together in blocks of `block`
+samples (default 10 = 10 ms at 1 kHz). After each block, sample by sample and condition by
+condition, the monitor's own objects run: `monitor.pipeline.FeaturePipeline.update` (one per
+condition), one batched `monitor.classifier.Classifier.predict_proba` call per sample on the (n, n_features)
+feature rows of all conditions, and the strategy object of `monitor.strategy.make_strategy`
+(one per condition; nothing is re-implemented here). The mode a strategy holds at the end of a block
+is applied with `plant.set_mode(mode, which=c)` at the next block boundary, so a decision reaches
+the plant 1-10 samples (at most 10 ms at the defaults) after the sample that caused it, like a
+command over the wire.
+
+Warm-up (default 5 s): the plant runs in normal mode and only the feature pipelines run, so their
+filters settle; the strategy objects are created at the first block boundary at or after the warm-up
+and act from then on. Switches, adverse episodes and full-ventilation events count only if they
+begin at or after the warm-up; continuous metrics use the samples after it. Two alternatives were
+tried and rejected: strategies running from t = 0 react to the pipelines' start-up transient (a
+state-4 blip at t ~ 0.2 s latched `identify` into adverse mode on non-ventilating conditions), and
+strategies running but not acted upon turn an adverse state carried over from the warm-up into an
+artificial switch at its end (one extra ineffective switch per category-1 condition).
+
+Inputs per strategy:
+- never: nothing (always normal);
+- identify / predict: the classifier's most probable state (argmax) of the pipeline features
+  (the pipeline is given the mode the drive runs in, as the live monitor is: a feature since adverse
+  mode changes how ventilation looks in current and speed);
+- observer: `ObserverStrategy.update(t, i_rms, omega)` with the pipeline's Kalman-smoothed RMS
+  current and shaft speed (features i_rms and omega);
+- oracle: the TRUE look-ahead state `plant_sim.truth.label_states(level)`. The look-ahead label is
+  not available online, but ventilation in the plant depends only on the sea (beta_T is a function
+  of the exogenous submergence, not of the control), so the level series is the same in every
+  closed-loop run of one condition/sea/seed: it is taken from the `never` run (or a plant-only
+  pre-pass) and fed to the oracle. `run_closed_loop` checks this and raises if it does not hold.
+
+Metrics (pure functions on per-sample arrays below; `mode` is the commanded mode the plant ran
+with, 0 normal / 1 adverse; `lam` the plant's controller blend 0..1; `level` 0 none / 1 partial /
+2 full). Only the evaluation window counts: events, episodes and switches whose onset is at or
+after the warm-up, continuous quantities over the samples after the warm-up.
+- switches: normal->adverse transitions of `mode`.
+- adverse episode: a maximal run of mode == 1, from switch-on to switch-off (an episode still open
+  at the end of the run is judged on the samples seen).
+- ineffective switches: adverse episodes during which no full ventilation (level 2) occurs.
+- full-ventilation event: a maximal run of level == 2; its onset is its first sample.
+  ventilation episode: the maximal run of level >= 1 that contains a full-ventilation event.
+- late: full-ventilation events whose onset has lam < 1, i.e. the adverse controller was not fully
+  active when full ventilation began (every event of `never` is late; missed events are also late).
+  Caveat: in plant_sim/plant.py the PI integrator tracks the applied torque as soon as adverse is
+  commanded, so the applied torque reaches the power-control torque within ~0.1 s of a switch-on,
+  long before lam reaches 1 (transition_time 1 s); "late" is therefore the pessimistic reading.
+- missed: full-ventilation events with no adverse command (mode == 1) at any sample of the event.
+- lead time: for events with mode == 1 at the onset whose adverse episode began inside the same
+  ventilation episode, onset time minus switch-on time (>= 0); the median over these events. Events
+  entered in adverse mode carried over from an earlier ventilation episode (the hold time) are
+  "pre-armed" and have no lead time. lag: for events switched on only after the onset (during the
+  event), switch-on time minus onset time; median reported beside the lead.
+- power fluctuation: sd and peak-to-peak of the motor power P_m / P_rated (reported in % of rated).
+- shaft-speed overshoot: 100 (max shaft_rpm / reference rpm - 1), reference `plant.omega_ref`.
+- mean thrust: mean propeller thrust T_p of the one modelled pod, kN.
+- also reported: share of samples in adverse command, mean motor power (% of rated), mean ship
+  speed (kn), so a thrust gain can be read against the energy it costs.
+
+CLI: `propvent control-eval` writes reports/control_eval.json (every run, every metric, the
+configuration and timings) and reports/control_eval.md (one table per sea model, strategies as rows,
+counts summed and continuous metrics averaged over conditions and seeds, plus the same over the runs
+with full ventilation, and the three targets: predict has >= 80 % fewer ineffective switches than
+identify, misses no full-ventilation event, and cuts the power-fluctuation sd of `never` by >= 30 %
+on the runs with full ventilation).
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+STRATEGIES = ("never", "identify", "observer", "predict", "oracle")
+CLASSIFIER_STRATEGIES = ("identify", "predict")
+FEATURE_STRATEGIES = ("identify", "predict", "observer")
+SEAS = ("regular", "irregular")
+DEFAULT_DURATION = 120.0   # s per condition and run; see the measured cost in the module report
+DEFAULT_WARMUP = 5.0       # s, strategies run but are not acted upon
+KN = 0.514444              # m/s per knot
+COUNT_KEYS = ("switches", "ineffective", "full_events", "late", "missed", "prearmed")
+MEAN_KEYS = ("power_sd_pct", "power_ptp_pct", "overshoot_pct", "thrust_kN", "power_mean_pct", "speed_kn")
+
+
+# --- metrics: pure functions on per-sample arrays -----------------------------------------------
+
+def runs(mask) -> tuple[np.ndarray, np.ndarray]:
+    """Maximal runs of True in a 1-D boolean array: (starts, ends), end exclusive."""
+    m = np.asarray(mask, bool).astype(np.int8)
+    d = np.diff(np.concatenate([[0], m, [0]]))
+    return np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+
+
+def switch_onsets(mode, start: int = 0) -> np.ndarray:
+    """Indices of normal->adverse transitions (first adverse sample) at or after `start`.
+    A series that begins in adverse mode counts a switch at index 0."""
+    s, _ = runs(np.asarray(mode) == 1)
+    return s[s >= start]
+
+
+def adverse_episodes(mode, start: int = 0) -> list[tuple[int, int]]:
+    """(on, off) sample ranges of adverse command, off exclusive, on >= start."""
+    s, e = runs(np.asarray(mode) == 1)
+    return [(int(a), int(b)) for a, b in zip(s, e) if a >= start]
+
+
+def full_events(level, start: int = 0) -> list[tuple[int, int]]:
+    """(onset, end) of full-ventilation events (maximal runs of level 2), end exclusive, onset >= start."""
+    s, e = runs(np.asarray(level) == 2)
+    return [(int(a), int(b)) for a, b in zip(s, e) if a >= start]
+
+
+def ineffective_switches(mode, level, start: int = 0) -> int:
+    """Adverse episodes during which no full ventilation occurs."""
+    level = np.asarray(level)
+    return sum(1 for a, b in adverse_episodes(mode, start) if not np.any(level[a:b] == 2))
+
+
+def late_events(level, lam, start: int = 0) -> int:
+    """Full-ventilation events whose onset has lam < 1 (adverse controller not fully active)."""
+    lam = np.asarray(lam)
+    return sum(1 for a, _ in full_events(level, start) if lam[a] < 1.0 - 1e-9)
+
+
+def missed_events(level, mode, start: int = 0) -> int:
+    """Full-ventilation events with no adverse command at any sample of the event."""
+    mode = np.asarray(mode)
+    return sum(1 for a, b in full_events(level, start) if not np.any(mode[a:b] == 1))
+
+
+def lead_lag(mode, level, rate: float, start: int = 0) -> dict:
+    """Per full-ventilation event: lead (s) of the switch before the onset, within the same
+    ventilation episode; lag (s) of a switch that came only during the event; pre-armed count.
+    Returns {"lead": [...], "lag": [...], "prearmed": int}."""
+    mode, level = np.asarray(mode), np.asarray(level)
+    v_s, v_e = runs(level >= 1)
+    a_s, _ = runs(mode == 1)
+    lead, lag, prearmed = [], [], 0
+    for on, end in full_events(level, start):
+        v0 = v_s[np.searchsorted(v_s, on, side="right") - 1]   # start of the ventilation episode
+        if mode[on] == 1:
+            k = np.searchsorted(a_s, on, side="right") - 1      # the adverse episode holding the onset
+            sw = a_s[k]
+            if sw >= v0:
+                lead.append((on - sw) / rate)
+            else:
+                prearmed += 1
+        else:
+            later = a_s[(a_s > on) & (a_s < end)]
+            if len(later):
+                lag.append((later[0] - on) / rate)
+    return {"lead": lead, "lag": lag, "prearmed": prearmed}
+
+
+def power_fluctuation(P_m, P_rated: float) -> tuple[float, float]:
+    """(sd, peak-to-peak) of P_m / P_rated, in % of rated power."""
+    p = np.asarray(P_m, float) / P_rated * 100.0
+    return float(np.std(p)), float(np.ptp(p))
+
+
+def overshoot_pct(shaft_rpm, ref_rpm: float) -> float:
+    """100 (max shaft speed / reference - 1), % (negative if the shaft never reaches the reference)."""
+    return float((np.max(shaft_rpm) / ref_rpm - 1.0) * 100.0)
+
+
+def _median(x) -> float | None:
+    return float(np.median(x)) if len(x) else None
+
+
+def condition_metrics(mode, lam, level, P_m, shaft_rpm, T_p, *, rate: float, P_rated: float, ref_rpm: float,
+                      start: int = 0, u=None) -> dict:
+    """Every metric of one closed-loop run of one condition (see the module docstring)."""
+    ll = lead_lag(mode, level, rate, start)
+    sd, ptp = power_fluctuation(P_m[start:], P_rated)
+    return {
+        "switches": int(len(switch_onsets(mode, start))),
+        "ineffective": ineffective_switches(mode, level, start),
+        "full_events": len(full_events(level, start)),
+        "late": late_events(level, lam, start),
+        "missed": missed_events(level, mode, start),
+        "prearmed": ll["prearmed"],
+        "lead_s": ll["lead"], "lag_s": ll["lag"],
+        "median_lead_s": _median(ll["lead"]), "median_lag_s": _median(ll["lag"]),
+        "adverse_share": float(np.mean(np.asarray(mode[start:]) == 1)),
+        "power_sd_pct": sd, "power_ptp_pct": ptp,
+        "overshoot_pct": overshoot_pct(shaft_rpm[start:], ref_rpm),
+        "thrust_kN": float(np.mean(T_p[start:]) / 1e3),
+        "power_mean_pct": float(np.mean(P_m[start:]) / P_rated * 100.0),
+        "speed_kn": float(np.mean(u[start:]) / KN) if u is not None else None,
+    }
+
+
+# --- the closed loop -----------------------------------------------------------------------------
+
+def true_levels(conditions, sea: str, seed: int, duration: float, rate: float = 1000.0, params=None) -> np.ndarray:
+    """Ventilation level (n, N) of a plant-only run (normal mode, 1 s blocks): the same in every
+    closed-loop run, as ventilation depends only on the sea."""
+    from plant_sim.plant import Plant
+    from propvent import config
+    plant = Plant(params or config.plant_params(), conditions, sea, seed, rate)
+    N = int(round(duration * rate))
+    out, done = [], 0
+    with single_thread_blas():
+        while done < N:
+            m = min(int(rate), N - done)
+            out.append(plant.step(m)["level"])
+            done += m
+    return np.concatenate(out, axis=1)
+
+
+@contextlib.contextmanager
+def single_thread_blas():
+    """Limit BLAS to one thread for the loop. The plant's irregular sea (plant_sim/sea.py
+    SeaResponse.at: (100 x 80) complex matrix-vector products once per simulated second and condition)
+    goes to multi-threaded OpenBLAS otherwise, which costs ~23 ms per call instead of ~0.4 ms here (the
+    thread hand-off of tiny products; measured on this 2-vCPU VM), i.e. ~0.65 s of every simulated
+    second for 32 irregular conditions. threadpoolctl is used if installed, else nothing changes."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duration: float, model_path=None,
+                    rate: float = 1000.0, block: int = 10, warmup: float = DEFAULT_WARMUP, *, params=None,
+                    classifier=None, true_level=None, strategy_cfg=None, keep_series: bool = False,
+                    progress=None) -> list[dict]:
+    """Run one strategy in closed loop on all `conditions` at once; one result dict per condition
+    (condition, sea, seed, strategy, the `condition_metrics`, wall time; `series` of per-sample arrays
+    if keep_series: mode, level, lam, P_m, shaft_rpm, T_p, u and, for identify/predict, pred_state,
+    0 during the warm-up). `model_path` (or a ready `classifier`) is needed for identify/predict only;
+    `true_level` (n, N) for the oracle is computed by a plant-only pre-pass if not given.
+    `progress`: an object with update(sim_seconds) (tqdm) or None."""
+    with single_thread_blas():
+        return _run_closed_loop(strategy_name, conditions, sea, seed, duration, model_path, rate, block, warmup,
+                                params, classifier, true_level, strategy_cfg, keep_series, progress)
+
+
+def _run_closed_loop(strategy_name, conditions, sea, seed, duration, model_path, rate, block, warmup, params,
+                     classifier, true_level, strategy_cfg, keep_series, progress):
+    from monitor.pipeline import FeaturePipeline, PipelineSettings
+    from monitor.strategy import make_strategy
+    from plant_sim.plant import Plant
+    from plant_sim.truth import label_states
+    from propvent import config
+
+    if strategy_name not in STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy_name!r}; choose from {', '.join(STRATEGIES)}")
+    params = params or config.plant_params()
+    scfg = strategy_cfg or config.load("strategy.toml")
+    conditions = list(conditions)
+    n, N = len(conditions), int(round(duration * rate))
+    w0 = int(round(warmup * rate))
+    if N <= w0:
+        raise ValueError(f"duration {duration} s must exceed the warm-up {warmup} s")
+    settings = PipelineSettings.from_config()
+    if settings.sample_rate != rate:
+        raise ValueError(f"the pipeline is configured for {settings.sample_rate:g} Hz, the run for {rate:g} Hz")
+
+    clf = None
+    if strategy_name in CLASSIFIER_STRATEGIES:
+        clf = classifier if classifier is not None else load_classifier(model_path, settings)
+    true_state = None
+    if strategy_name == "oracle":
+        if true_level is None:
+            true_level = true_levels(conditions, sea, seed, duration, rate, params)
+        true_level = np.asarray(true_level)
+        if true_level.shape != (n, N):
+            raise ValueError(f"true_level must have shape {(n, N)}, got {true_level.shape}")
+        true_state = [label_states(lv).tolist() for lv in true_level]
+
+    t_wall, t_cpu = time.perf_counter(), time.process_time()
+    plant = Plant(params, conditions, sea, seed, rate)
+    pipes = [FeaturePipeline(settings) for _ in range(n)] if strategy_name in FEATURE_STRATEGIES else None
+    strats = None   # created at the first block after the warm-up (see the module docstring)
+    applied = ["normal"] * n
+    modes = list(applied)
+    keys_f = ("lam", "P_m", "shaft_rpm", "T_p", "u")
+    buf = {k: np.empty((n, N), np.float64) for k in keys_f}
+    buf["mode"] = np.empty((n, N), np.int8)
+    buf["level"] = np.empty((n, N), np.int8)
+    pred = np.zeros((n, N), np.int8) if clf is not None else None
+    names = list(settings.feature_names)
+    k_omega, k_irms = names.index("omega"), names.index("i_rms")
+    if clf is not None and clf.n_features != len(names):
+        raise ValueError(f"the model takes {clf.n_features} features, the pipeline gives {len(names)} ({names})")
+    X = np.empty((n, len(names)), np.float32)
+    rng_c = range(n)
+    done = 0
+    while done < N:
+        m = min(block, N - done)
+        out = plant.step(m)
+        for k in buf:
+            buf[k][:, done:done + m] = out[k]
+        if strategy_name != "never":
+            if strats is None and done >= w0:
+                strats = [make_strategy(strategy_name, scfg, params, rate) for _ in range(n)]
+            ts = out["t_sim"][0].tolist()
+            if pipes is not None:
+                ia, sp = out["i_abc"].tolist(), out["speed_rpm"].tolist()
+            for j in range(m):
+                t = ts[j]
+                if strats is None:   # warm-up: only the pipelines run (they settle)
+                    if pipes is not None:
+                        for c in rng_c:
+                            pipes[c].update(ia[c][j], sp[c][j], applied[c])
+                    continue
+                if clf is not None:
+                    for c in rng_c:   # applied[c]: the mode the drive runs in during this block
+                        X[c] = pipes[c].update(ia[c][j], sp[c][j], applied[c])
+                    st = (clf.predict_proba(X).argmax(axis=1) + 1)
+                    pred[:, done + j] = st
+                    st = st.tolist()
+                    modes = [strats[c].update(t, st[c]) for c in rng_c]
+                elif strategy_name == "observer":
+                    modes = []
+                    for c in rng_c:
+                        f = pipes[c].update(ia[c][j], sp[c][j], applied[c])
+                        modes.append(strats[c].update(t, f[k_irms], f[k_omega]))
+                else:  # oracle
+                    k = done + j
+                    modes = [strats[c].update(t, true_state[c][k]) for c in rng_c]
+        done += m
+        for c in rng_c:   # the decision at the end of this block drives the next block
+            if modes[c] != applied[c]:
+                plant.set_mode(modes[c], which=c)
+                applied[c] = modes[c]
+        if progress is not None:
+            progress.update(m / rate)
+    wall, cpu = time.perf_counter() - t_wall, time.process_time() - t_cpu
+    if true_level is not None and not np.array_equal(true_level, buf["level"]):
+        raise RuntimeError("the closed-loop ventilation level differs from the open-loop one: ventilation "
+                           "depends on the control in this plant, so the oracle's look-ahead labels are invalid")
+
+    ref_rpm = plant.omega_ref * 60 / (2 * np.pi)
+    P_rated = params["motor"]["P_rated"]
+    results = []
+    for c, cond in enumerate(conditions):
+        r = {"condition": cond.no, "wind": cond.wind, "period": cond.period, "hs": cond.hs, "sea": sea, "seed": seed,
+             "strategy": strategy_name, "duration_s": duration, "warmup_s": warmup, "block": block,
+             "ref_rpm": float(ref_rpm[c]), "wall_s": wall / n, "cpu_s": cpu / n,
+             "category": int({2: 1, 1: 2, 0: 3}[int(buf["level"][c, w0:].max())])}
+        r.update(condition_metrics(buf["mode"][c], buf["lam"][c], buf["level"][c], buf["P_m"][c],
+                                   buf["shaft_rpm"][c], buf["T_p"][c], rate=rate, P_rated=P_rated,
+                                   ref_rpm=float(ref_rpm[c]), start=w0, u=buf["u"][c]))
+        if keep_series:
+            r["series"] = {k: v[c] for k, v in buf.items()}
+            if pred is not None:
+                r["series"]["pred_state"] = pred[c]
+        results.append(r)
+    return results
+
+
+def load_classifier(model_path, settings=None):
+    """models/<name>.ubj with its manifest, checked against the pipeline settings -> Classifier."""
+    from monitor.classifier import Classifier
+    from training.model import load_model
+    if model_path is None:
+        raise ValueError("identify/predict need a model (--model models/default.ubj)")
+    booster, _, _ = load_model(model_path, settings)
+    return Classifier(booster)
+
+
+# --- aggregation and reports ---------------------------------------------------------------------
+
+def aggregate(results: list[dict]) -> dict:
+    """Counts summed, continuous metrics averaged over the given runs, lead/lag medians pooled over events."""
+    if not results:
+        return {"runs": 0}
+    a = {"runs": len(results)}
+    for k in COUNT_KEYS:
+        a[k] = int(sum(r[k] for r in results))
+    for k in MEAN_KEYS:
+        v = [r[k] for r in results if r.get(k) is not None]
+        a[k] = float(np.mean(v)) if v else None
+    a["overshoot_max_pct"] = float(max(r["overshoot_pct"] for r in results))
+    a["adverse_share"] = float(np.mean([r["adverse_share"] for r in results]))
+    lead = [x for r in results for x in r["lead_s"]]
+    lag = [x for r in results for x in r["lag_s"]]
+    a["median_lead_s"], a["n_lead"] = _median(lead), len(lead)
+    a["median_lag_s"], a["n_lag"] = _median(lag), len(lag)
+    return a
+
+
+def summarise(results: list[dict]) -> dict:
+    """{sea: {"all": {strategy: agg}, "full": {strategy: agg}}}; "full" = runs whose condition had at
+    least one full-ventilation event in the evaluation window (the same set for every strategy)."""
+    out = {}
+    for sea in SEAS:
+        rs = [r for r in results if r["sea"] == sea]
+        if not rs:
+            continue
+        full_keys = {(r["condition"], r["seed"]) for r in rs if r["full_events"] > 0}
+        strategies = [s for s in STRATEGIES if any(r["strategy"] == s for r in rs)]
+        out[sea] = {
+            "all": {s: aggregate([r for r in rs if r["strategy"] == s]) for s in strategies},
+            "full": {s: aggregate([r for r in rs if r["strategy"] == s and (r["condition"], r["seed"]) in full_keys])
+                     for s in strategies},
+            "full_conditions": sorted({c for c, _ in full_keys}),
+        }
+    return out
+
+
+def targets(summary_sea: dict) -> list[dict]:
+    """The three targets for one sea model (None where a strategy needed for it was not run)."""
+    al, fu = summary_sea["all"], summary_sea["full"]
+    out = []
+    if "predict" in al and "identify" in al:
+        i, p = al["identify"]["ineffective"], al["predict"]["ineffective"]
+        red = (1 - p / i) if i else None
+        ok = (red is not None and red >= 0.8) or (i == 0 and p == 0)
+        text = (f"identify {i}, predict {p} ineffective switches: "
+                + (f"{red * 100:.0f} % fewer" if red is not None else "identify has none"))
+        out.append({"key": "ineffective", "target": "predict: >= 80 % fewer ineffective switches than identify", "reached": bool(ok),
+                    "identify": i, "predict": p, "reduction": red, "text": text})
+    if "predict" in al:
+        mi, ev = al["predict"]["missed"], al["predict"]["full_events"]
+        out.append({"key": "missed", "target": "predict: misses no full-ventilation event", "reached": mi == 0, "missed": mi,
+                    "full_events": ev, "text": f"missed {mi} of {ev} full-ventilation events"})
+    if "predict" in fu and "never" in fu and fu["never"].get("runs"):
+        sn, sp = fu["never"]["power_sd_pct"], fu["predict"]["power_sd_pct"]
+        red = 1 - sp / sn
+        an, ap = al["never"]["power_sd_pct"], al["predict"]["power_sd_pct"]
+        out.append({"key": "power_sd", "target": "predict: power-fluctuation sd >= 30 % below never (runs with full ventilation)",
+                    "reached": red >= 0.3, "never": sn, "predict": sp, "reduction": red,
+                    "reduction_all_runs": 1 - ap / an,
+                    "text": (f"sd {sn:.2f} -> {sp:.2f} % of rated: {red * 100:.0f} % lower "
+                             f"(over all runs {an:.2f} -> {ap:.2f}: {(1 - ap / an) * 100:.0f} %)")})
+    elif "predict" in fu:
+        out.append({"key": "power_sd", "target": "predict: power-fluctuation sd >= 30 % below never (runs with full ventilation)",
+                    "reached": None, "text": "no run with full ventilation, or `never` not run"})
+    return out
+
+
+def _fmt(v, nd=2):
+    if v is None:
+        return "-"
+    if isinstance(v, float) and math.isnan(v):
+        return "-"
+    return f"{v:.{nd}f}" if isinstance(v, float) else str(v)
+
+
+COLUMNS = (("runs", "runs", 0), ("full_events", "full events", 0), ("switches", "switches", 0),
+           ("ineffective", "ineffective", 0), ("late", "late", 0), ("missed", "missed", 0),
+           ("prearmed", "pre-armed", 0), ("median_lead_s", "median lead s", 2), ("median_lag_s", "median lag s", 2),
+           ("adverse_share", "adverse share", 3), ("power_sd_pct", "P sd %", 2), ("power_ptp_pct", "P p-p %", 1),
+           ("overshoot_pct", "overshoot %", 2), ("overshoot_max_pct", "overshoot max %", 2),
+           ("thrust_kN", "thrust kN", 1), ("power_mean_pct", "P mean %", 2), ("speed_kn", "speed kn", 3))
+
+
+def _table(agg: dict) -> list[str]:
+    lines = ["| strategy | " + " | ".join(c[1] for c in COLUMNS) + " |",
+             "|---|" + "---:|" * len(COLUMNS)]
+    for s, a in agg.items():
+        if not a.get("runs"):
+            continue
+        lines.append(f"| {s} | " + " | ".join(_fmt(a.get(k), nd) for k, _, nd in COLUMNS) + " |")
+    return lines
+
+
+def render_markdown(summary: dict, meta: dict) -> str:
+    L = ["# Closed-loop control evaluation", "",
+         f"Conditions `{meta['conditions']}`, seeds {meta['seeds']}, {meta['duration']:g} s per run "
+         f"(the first {meta['warmup']:g} s not counted), {meta['rate']:g} Hz, decisions applied at the next "
+         f"{meta['block']}-sample block boundary (<= {meta['block'] / meta['rate'] * 1e3:g} ms delay). "
+         f"Model `{meta['model']}`. Wall time {meta['wall_s']:.0f} s.", "",
+         "Counts are summed and continuous metrics averaged over conditions and seeds; lead/lag medians "
+         "pooled over events. Definitions: training/control_eval.py docstring (switch = normal->adverse; "
+         "ineffective = adverse episode without full ventilation; late = full-ventilation onset with the "
+         "controller blend lam < 1; missed = full-ventilation event without any adverse command during it; "
+         "lead = onset minus switch-on within the same ventilation episode; P = motor power / rated).", ""]
+    for key, what in (("cost_s_per_sim_s", "wall"), ("cpu_s_per_sim_s", "CPU")):
+        if meta.get(key):
+            L.append(f"Cost, {what} s per simulated s of one run of all {meta.get('n_conditions', '?')} conditions: "
+                     + "; ".join(f"{sea} " + ", ".join(f"{k} {v:.2f}" for k, v in d.items())
+                                 for sea, d in meta[key].items()) + ".")
+    L.append("")
+    for sea, s in summary.items():
+        L += [f"## {sea} sea", "", "All runs:", ""] + _table(s["all"]) + [""]
+        L += [f"Runs with full ventilation (conditions {s['full_conditions'] or 'none'}):", ""]
+        L += _table(s["full"]) + [""]
+        L += ["Targets:", ""]
+        for t in targets(s):
+            mark = {True: "reached", False: "NOT reached", None: "not evaluable"}[t["reached"]]
+            L.append(f"- {t['target']}: **{mark}** ({t['text']})")
+        L.append("")
+    return "\n".join(L)
+
+
+def _jsonable(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+# --- CLI -----------------------------------------------------------------------------------------
+
+class _Clamped:
+    """A tqdm bar that float sums of sim-seconds never push past its total."""
+
+    def __init__(self, bar):
+        self.bar = bar
+
+    def update(self, x):
+        x = min(x, self.bar.total - self.bar.n)
+        if x > 0:
+            self.bar.update(x)
+
+    def set_description(self, d):
+        self.bar.set_description(d, False)
+
+
+class _QueueProgress:
+    """progress.update(sim_s) from a worker process, forwarded in ~1 s chunks through a queue."""
+
+    def __init__(self, q):
+        self.q, self.acc = q, 0.0
+
+    def update(self, x):
+        self.acc += x
+        if self.acc >= 1.0:
+            self.q.put(self.acc)
+            self.acc = 0.0
+
+    def flush(self):
+        if self.acc:
+            self.q.put(self.acc)
+            self.acc = 0.0
+
+
+def evaluate_group(sea, seed, strategies, conditions, duration, model_path, rate=1000.0, block=10,
+                   warmup=DEFAULT_WARMUP, classifier=None, progress=None) -> list[dict]:
+    """All strategies on one (sea, seed); `never` first so the oracle reuses its ventilation levels."""
+    from propvent import config
+    params = config.plant_params()
+    scfg = config.load("strategy.toml")
+    order = [s for s in STRATEGIES if s in strategies]
+    clf = classifier
+    if clf is None and any(s in CLASSIFIER_STRATEGIES for s in order):
+        clf = load_classifier(model_path)
+    results, level = [], None
+    for s in order:
+        if progress is not None and hasattr(progress, "set_description"):
+            progress.set_description(f"{sea} seed {seed} {s}")
+        rs = run_closed_loop(s, conditions, sea, seed, duration, model_path, rate, block, warmup,
+                             params=params, classifier=clf, true_level=level, strategy_cfg=scfg,
+                             keep_series=(s == "never"), progress=progress)
+        if s == "never":
+            level = np.stack([r.pop("series")["level"] for r in rs])
+        results += rs
+    if progress is not None and hasattr(progress, "flush"):
+        progress.flush()
+    return results
+
+
+def _worker(args):
+    q = args.pop("queue")
+    return evaluate_group(**args, progress=_QueueProgress(q) if q is not None else None)
+
+
+def evaluate(strategies, conditions, seas, seeds, duration, model_path, rate=1000.0, block=10,
+             warmup=DEFAULT_WARMUP, progress=True, jobs=1) -> list[dict]:
+    """Every (sea, seed, strategy) run over all conditions. With jobs > 1 the (sea, seed) groups run
+    in that many worker processes (each single-threaded: ONNX Runtime on one thread)."""
+    groups = [(sea, seed) for sea in seas for seed in seeds]
+    n_strat = len([s for s in STRATEGIES if s in strategies])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = _Clamped(tqdm(total=len(groups) * n_strat * duration, unit="sim-s", smoothing=0.1,
+                            bar_format="{desc} {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} sim-s "
+                                       "[{elapsed}<{remaining}]"))
+    common = dict(strategies=strategies, conditions=list(conditions), duration=duration, model_path=model_path,
+                  rate=rate, block=block, warmup=warmup)
+    results = []
+    if jobs <= 1 or len(groups) == 1:
+        clf = load_classifier(model_path) if any(s in CLASSIFIER_STRATEGIES for s in strategies) else None
+        for sea, seed in groups:
+            results += evaluate_group(sea, seed, classifier=clf, progress=bar, **common)
+    else:
+        import multiprocessing as mp
+        import queue as queue_mod
+        from concurrent.futures import ProcessPoolExecutor, wait
+        ctx = mp.get_context("spawn")   # fresh interpreters: no forked ONNX Runtime / XGBoost thread state
+        with ctx.Manager() as man, ProcessPoolExecutor(max_workers=min(jobs, len(groups)), mp_context=ctx) as ex:
+            q = man.Queue() if bar is not None else None
+            futs = [ex.submit(_worker, dict(sea=sea, seed=seed, queue=q, **common)) for sea, seed in groups]
+            pending = set(futs)
+            while pending:
+                if q is not None:
+                    try:
+                        bar.update(q.get(timeout=0.5))
+                    except queue_mod.Empty:
+                        pass
+                _, pending = wait(pending, timeout=0 if q is not None else 1.0)
+                if bar is not None:
+                    bar.set_description(f"{len(groups) - len(pending)}/{len(groups)} sea-seed groups done")
+            while q is not None and not q.empty():
+                bar.update(q.get())
+            for f in futs:
+                results += f.result()
+    if bar is not None:
+        bar.bar.close()
+    return results
+
+
+def main(args) -> int:
+    from propvent import config
+    t0 = time.perf_counter()
+    strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
+    bad = [s for s in strategies if s not in STRATEGIES]
+    if bad:
+        raise ValueError(f"unknown strategies {bad}; choose from {', '.join(STRATEGIES)}")
+    seas = SEAS if args.sea == "both" else (args.sea,)
+    seeds = [int(s) for s in str(args.seeds).split(",") if s.strip()]
+    conditions = config.parse_conditions(args.conditions)
+    model = args.model if any(s in CLASSIFIER_STRATEGIES for s in strategies) else None
+    results = evaluate(strategies, conditions, seas, seeds, args.duration, model, args.rate, args.block,
+                       args.warmup, progress=not args.quiet, jobs=args.jobs)
+    wall = time.perf_counter() - t0
+    summary = summarise(results)
+    meta = {"conditions": args.conditions, "seas": list(seas), "seeds": seeds, "duration": args.duration,
+            "warmup": args.warmup, "rate": args.rate, "block": args.block, "model": model,
+            "strategies": strategies, "jobs": args.jobs, "wall_s": wall,
+            "condition_sim_s_per_wall_s": len(results) * args.duration / wall if wall > 0 else None,
+            # wall seconds one run (all conditions at once) takes per simulated second, per sea and strategy
+            "cost_s_per_sim_s": {sea: {s: sum(r["wall_s"] for r in results if r["sea"] == sea and r["strategy"] == s)
+                                       / (args.duration * len(seeds)) for s in strategies} for sea in seas},
+            # the same in CPU seconds of the process (robust to other jobs sharing the cores)
+            "cpu_s_per_sim_s": {sea: {s: sum(r["cpu_s"] for r in results if r["sea"] == sea and r["strategy"] == s)
+                                      / (args.duration * len(seeds)) for s in strategies} for sea in seas},
+            "n_conditions": len(conditions)}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"meta": meta, "summary": summary, "targets": {sea: targets(s) for sea, s in summary.items()},
+           "runs": results}
+    (out / "control_eval.json").write_text(json.dumps(doc, indent=1, default=_jsonable))
+    md = render_markdown(summary, meta)
+    (out / "control_eval.md").write_text(md + "\n")
+    if not args.quiet:
+        print(md)
+    print(f"wrote {out / 'control_eval.json'} and {out / 'control_eval.md'} ({wall:.0f} s)")
+    return 0
+
+
+def _default_seed() -> int:
+    try:
+        from propvent import config
+        return int(config.load("training.toml")["data"]["test_seed"])
+    except (FileNotFoundError, KeyError, ValueError):
+        return 1000
+
+
+def add_parser(sub, rt=None):
+    p = sub.add_parser("control-eval", help="closed-loop evaluation of the switching strategies",
+                       description="Closed-loop runs of the plant with the monitor's pipeline, classifier and "
+                                   "switching strategies; writes control_eval.json and control_eval.md.")
+    p.add_argument("--conditions", default="all", help="all | 1,5,26 | wind=W,period=T,hs=H")
+    p.add_argument("--sea", choices=("regular", "irregular", "both"), default="both")
+    p.add_argument("--seeds", default=str(_default_seed()),
+                   help="comma-separated plant seeds (default: configs/training.toml test_seed, a sea the "
+                        "training data never saw)")
+    p.add_argument("--duration", type=float, default=DEFAULT_DURATION, help="s per run (incl. warm-up)")
+    p.add_argument("--warmup", type=float, default=DEFAULT_WARMUP, help="s at the start not acted upon nor counted")
+    p.add_argument("--model", default="models/default.ubj", help="classifier for identify/predict")
+    p.add_argument("--strategies", default=",".join(STRATEGIES), help=f"comma-separated from {','.join(STRATEGIES)}")
+    p.add_argument("--rate", type=float, default=1000.0, help="samples per second")
+    p.add_argument("--block", type=int, default=10, help="samples per plant step; decisions apply at block boundaries")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes, one per (sea, seed) group (2 cores: 2)")
+    p.add_argument("--out", default="reports", help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no table on stdout")
+    p.set_defaults(func=main)
+    return p

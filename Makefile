@@ -18,3 +18,17 @@ test: install
 	$(BIN)/python -m pytest
 
 .PHONY: install demo test
+
+# Everything behind the README's numbers (about 1.5 h on 2 cores; the tuning run is most of it).
+reports: install
+	$(BIN)/propvent dataset --out data/regular --duration 120 --sea regular
+	$(BIN)/propvent dataset --out data/irregular --duration 600 --sea irregular
+	$(BIN)/propvent tune --jobs 2
+	$(BIN)/propvent train --from-tuning reports/tuning.json
+	$(BIN)/propvent evaluate
+	$(BIN)/propvent control-eval
+	$(BIN)/propvent bench-plant
+	$(BIN)/propvent bench --duration 10
+	$(BIN)/propvent bench-publisher --duration 600 > reports/publisher_soak.json
+
+.PHONY: reports

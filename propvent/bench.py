@@ -188,10 +188,10 @@ def sustained(runs) -> str:
     best = max((r["thrusters"] for r in ok), default=0)
     per = max(r["cpu_percent"]["monitor"] / r["thrusters"] for r in at1k)
     sim_per = max((r["cpu_percent"]["sim"] or 0) / r["thrusters"] for r in at1k)
-    est = int(90 // max(per, sim_per, 1e-9))
-    return (f"{best} measured without loss (largest tested count that kept monitor CPU < 90 %); "
-            f"~{est} estimated from the busiest process's CPU per thruster "
-            f"(monitor {per:.1f} %, simulator {sim_per:.1f} % of a core per thruster)")
+    est = int(90 // max(per, 1e-9))
+    return (f"{best} measured without loss (largest tested count with monitor CPU < 90 %); ~{est} estimated for "
+            f"the monitor alone on its core from its CPU per thruster ({per:.1f} % of a core); the simulator "
+            f"that stands in for the drives costs {sim_per:.1f} % of a core per thruster and is the harness's limit")
 
 
 def main(a) -> int:

@@ -78,6 +78,8 @@ from pathlib import Path
 
 import numpy as np
 
+from training.model import jsonable
+
 STRATEGIES = ("never", "identify", "observer", "predict", "oracle")
 CLASSIFIER_STRATEGIES = ("identify", "predict")
 FEATURE_STRATEGIES = ("identify", "predict", "observer")
@@ -497,14 +499,6 @@ def render_markdown(summary: dict, meta: dict) -> str:
     return "\n".join(L)
 
 
-def _jsonable(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o))
-
-
 # --- CLI -----------------------------------------------------------------------------------------
 
 class _Clamped:
@@ -646,7 +640,7 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     doc = {"meta": meta, "summary": summary, "targets": {sea: targets(s) for sea, s in summary.items()},
            "runs": results}
-    (out / "control_eval.json").write_text(json.dumps(doc, indent=1, default=_jsonable))
+    (out / "control_eval.json").write_text(json.dumps(doc, indent=1, default=jsonable))
     md = render_markdown(summary, meta)
     (out / "control_eval.md").write_text(md + "\n")
     if not args.quiet:

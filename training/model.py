@@ -52,11 +52,12 @@ def save_model(booster: xgb.Booster, name_or_path, manifest: dict) -> Path:
         path = MODELS_DIR / f"{name_or_path}.ubj"
     path.parent.mkdir(parents=True, exist_ok=True)
     booster.save_model(str(path))
-    path.with_suffix(".json").write_text(json.dumps(manifest, indent=1, default=_jsonable))
+    path.with_suffix(".json").write_text(json.dumps(manifest, indent=1, default=jsonable))
     return path
 
 
-def _jsonable(o):
+def jsonable(o):
+    """json.dumps default= for numpy scalars and arrays."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

@@ -873,7 +873,7 @@ def report_main(a) -> int:
         fig_convergence(comp, figs["convergence"])
     R["figures"] = {k: v.name for k, v in figs.items()}
     R["wall_s"] = round(time.perf_counter() - t_start, 1)
-    (out / "evaluation.json").write_text(json.dumps(R, indent=1, default=model._jsonable))
+    (out / "evaluation.json").write_text(json.dumps(R, indent=1, default=model.jsonable))
     write_markdown(R, out / "evaluation.md")
     print(f"wrote {out / 'evaluation.md'}, evaluation.json and {', '.join(v.name for v in figs.values())} "
           f"({R['wall_s']:.0f} s)")
@@ -918,7 +918,7 @@ def sea_state_main(a) -> int:
     if a.json:
         p = Path(a.json)
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(out, indent=1, default=model._jsonable))
+        p.write_text(json.dumps(out, indent=1, default=model.jsonable))
     rec = " ".join(f"{k}:{'—' if v is None else f'{v:.3f}'}" for k, v in s["per_state_recall"].items())
     sh = " ".join(f"{k}:{v:.3f}" for k, v in out["state_share"].items())
     print(f"{a.sea} sea wind {cond.wind:g} m/s, period {cond.period:g} s, Hs {cond.hs:g} m, seed {seed}, "

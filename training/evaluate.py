@@ -808,8 +808,8 @@ def report_main(a) -> int:
         warnings.append(f"the tuning used seas {tuning.get('seas')}, this evaluation {list(seas)}; refits use {list(seas)}.")
     excl = manifest.get("verification_conditions_excluded")
     if excl is None:
-        warnings.append(f"the model manifest does not say which conditions it held out; its verification scores "
-                        f"may include training data.")
+        warnings.append("the model manifest does not say which conditions it held out; its verification scores "
+                        "may include training data.")
     elif sorted(excl) != sorted(ctx.verif):
         warnings.append(f"the model held out conditions {excl}, not this evaluation's verification conditions "
                         f"{ctx.verif}: its verification scores include conditions it was trained on.")

@@ -33,8 +33,8 @@ def fit_open_water(J_table, K_table, degree=3):
 
 def open_water_coefficient(coeffs, J):
     """K_T(J) or K_Q(J) from a fitted polynomial (Horner); eq. (3)'s coefficients [-]."""
-    out = np.zeros_like(np.asarray(J, dtype=float)) + coeffs[0]
-    for c in coeffs[1:]:
+    out = coeffs[0] * J + coeffs[1]
+    for c in coeffs[2:]:
         out = out * J + c
     return out
 

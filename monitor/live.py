@@ -14,6 +14,7 @@ import logging
 import queue
 import signal
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -53,9 +54,11 @@ class Monitor:
         self.counts = {"samples": 0, "messages": 0, "malformed": 0, "gaps": 0, "lost": 0, "duplicates": 0,
                        "out_of_order": 0, "nan": 0, "commands": 0, "truth_messages": 0, "truth_malformed": 0}
         self.stage_ns = dict.fromkeys(STAGES, 0)
-        self.latency_us: list[float] = []
+        # evaluation history, bounded so a monitor can run for a voyage: the summary covers the last
+        # `history` samples (configs/runtime.toml [monitor] history_samples)
+        self.history = int(config.load("runtime.toml")["monitor"]["history_samples"])
+        self.latency_us: deque = deque(maxlen=self.history)
         self.predicted: dict[int, int] = {}     # seq -> predicted state
-        self.modes: dict[int, str] = {}         # seq -> commanded mode after this sample
         self.truth_state: dict[int, int] = {}   # seq -> true state (1..4), resolved late for 2/4
         self.truth_level: dict[int, int] = {}
         self.switch_on: list[int] = []          # seqs where adverse was commanded
@@ -129,8 +132,9 @@ class Monitor:
         te = time.perf_counter_ns()
         self.latency_us.append(lat)
         self.predicted[seq] = state
-        self.modes[seq] = mode
         self.counts["samples"] += 1
+        if self.counts["samples"] % 1000 == 0:
+            self._trim()
         if self.recorder is not None:
             self._buf[self._nbuf] = (seq, s["t_sim"], i_abc[0], i_abc[1], i_abc[2], rpm, w, dw, self.pipeline.last_rms,
                                      i, di, p[0], p[1], p[2], p[3], state, 1.0 if mode == "adverse" else 0.0, lat)
@@ -141,6 +145,15 @@ class Monitor:
         for k, d in (("features", tb - ta), ("classifier", tc - tb), ("strategy", td - tc), ("publish", te - td),
                      ("logging", tf - te)):
             self.stage_ns[k] += d
+
+    def _trim(self):
+        """Forget evaluation history older than `history` samples (dicts keep insertion order)."""
+        for d in (self.predicted, self.truth_state, self.truth_level):
+            while len(d) > self.history:
+                d.pop(next(iter(d)))
+        oldest = (self.last_seq or 0) - self.history
+        self.switch_on = [k for k in self.switch_on if k >= oldest]
+        self.switch_off = [k for k in self.switch_off if k >= oldest]
 
     def flush_log(self):
         if self.recorder is None:

@@ -241,16 +241,11 @@ def _recorder(a):
     return None
 
 
-def thruster_names(thruster: str, k: int) -> list[str]:
-    """The publisher's naming: `thruster` alone, or <name>1..<name>K (plant_sim.publisher)."""
-    return [thruster] if k == 1 else [f"{thruster.rstrip('0123456789')}{i + 1}" for i in range(k)]
-
-
 def run(a) -> dict:
     """Zenoh loop: callbacks only queue bytes, this loop processes them; stop on a signal, --duration,
     idle timeout or when the plant's liveliness token goes away. One Monitor per thruster."""
     import zenoh
-    names = thruster_names(a.thruster, a.thrusters)
+    names = wire.thruster_names(a.thruster, a.thrusters)
     keys = [{t: wire.key(a.prefix, a.vessel, n, t) for t in ("motor", "truth", "cmd", "state", "alive")} for n in names]
     q: queue.SimpleQueue = queue.SimpleQueue()
     stop = {"flag": False, "plant_gone": 0}

@@ -10,8 +10,8 @@ import math
 
 from monitor.strategy import DebouncedSwitch
 from plant_sim import physics as ph
+from plant_sim.plant import KN
 
-KN = 0.514444
 
 
 class LoadTorqueObserver:
@@ -42,9 +42,7 @@ class ObserverStrategy:
     def __init__(self, ocfg: dict, swcfg: dict, plant: dict, sample_rate: float):
         sh, mo, pr, sp, env = plant["shaft"], plant["motor"], plant["propeller"], plant["ship"], plant["environment"]
         self.obs = LoadTorqueObserver(sh["Is"], sh["k_omega"], ocfg["w0"], ocfg["zeta"], 1.0 / sample_rate)
-        omega_rated = mo["n_rated_rpm"] * 2 * math.pi / 60
-        Q_rated = mo["P_rated"] / omega_rated
-        psi_f = Q_rated / (1.5 * mo["pole_pairs"] * math.sqrt(2) * mo["I_rated_rms"])
+        psi_f = ph.pmsm_flux_linkage(mo["P_rated"], mo["n_rated_rpm"], mo["pole_pairs"], mo["I_rated_rms"])
         self.k_torque = 1.5 * mo["pole_pairs"] * psi_f * math.sqrt(2)    # Q_m = k_torque * I_rms
         self.KQ = ph.fit_open_water(pr["J_table"], pr["KQ_table"])
         self.Va = sp["speed_kn"] * KN * (1 - sp["wake_fraction"])        # nominal inflow: the drive does not know Va

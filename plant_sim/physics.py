@@ -178,6 +178,13 @@ def propeller_submergence(h0, zeta_p, heave, pitch, x_p):
 
 # --- Motor current (PMSM under field-oriented control) ----------------------------------------
 
+def pmsm_flux_linkage(P_rated, n_rated_rpm, pole_pairs, I_rated_rms):
+    """PM flux linkage psi_f [Wb] that gives rated torque P_rated / omega_rated at the rated phase
+    current (amplitude sqrt(2) I_rated_rms) with i_d = 0: Q = 1.5 p psi_f i_q."""
+    Q_rated = P_rated / (n_rated_rpm * 2.0 * np.pi / 60.0)
+    return Q_rated / (1.5 * pole_pairs * np.sqrt(2.0) * I_rated_rms)
+
+
 def phase_current_amplitude(Q_m, pole_pairs, psi_f):
     """PMSM with i_d = 0: Q_m = 1.5 p psi_f i_q, so the phase-current amplitude is i_q [A]."""
     return Q_m / (1.5 * pole_pairs * psi_f)

@@ -59,7 +59,7 @@ class Plant:
         self.KQ = ph.fit_open_water(prop["J_table"], prop["KQ_table"])
         self.omega_rated = motor["n_rated_rpm"] * 2 * np.pi / 60
         self.Q_rated = motor["P_rated"] / self.omega_rated
-        self.psi_f = self.Q_rated / (1.5 * motor["pole_pairs"] * np.sqrt(2) * motor["I_rated_rms"])
+        self.psi_f = ph.pmsm_flux_linkage(motor["P_rated"], motor["n_rated_rpm"], motor["pole_pairs"], motor["I_rated_rms"])
         self.Kp = shaft["Is"] * ctl["speed_bandwidth"]
         self.Ki = self.Kp * ctl["speed_bandwidth"] / 4.0
         self.m = env["rho_w"] * ship["Cb"] * ship["L"] * ship["B"] * ship["d"]

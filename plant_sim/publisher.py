@@ -30,7 +30,7 @@ class RealtimePlant:
                  thruster="pod1", prefix="propvent", zenoh_config=None, listen=None, connect=None,
                  max_command_age=1.0, thrusters=1, watch_state=False, truth_every=10):
         self.k = int(thrusters)
-        self.names = [thruster] if self.k == 1 else [f"{thruster.rstrip('0123456789')}{i + 1}" for i in range(self.k)]
+        self.names = wire.thruster_names(thruster, self.k)
         self.plant = Plant(params, [condition] * self.k, sea, seed, rate)
         self.rate, self.batch, self.max_age = rate, int(batch), max_command_age
         self.keys = [{t: wire.key(prefix, vessel, name, t) for t in ("motor", "truth", "cmd", "state", "alive")}

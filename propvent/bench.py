@@ -23,10 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from propvent import config, net, wire
-
-
-def _cmd(*args):
-    return [sys.executable, "-m", "propvent.cli", *args]
+from propvent.demo import last_json, propvent_cmd
 
 
 def _env(cpu):
@@ -34,13 +31,6 @@ def _env(cpu):
     if (os.cpu_count() or 1) > 1:
         env["PROPVENT_CPU"] = str(cpu)
     return env
-
-
-def _last_json(text, key):
-    for line in reversed(text.strip().splitlines()):
-        if line.startswith("{") and f'"{key}"' in line:
-            return json.loads(line)[key]
-    return {}
 
 
 def run_pair(rate, thrusters, duration, model, recording=None):
@@ -51,14 +41,14 @@ def run_pair(rate, thrusters, duration, model, recording=None):
                 "--idle-timeout", "10"]
     if recording:
         mon_args += ["--rerun", recording]
-    mon = subprocess.Popen(_cmd(*mon_args), env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sim = subprocess.Popen(_cmd("sim", "--condition", "3", "--rate", str(rate), "--batch", str(batch), "--duration",
+    mon = subprocess.Popen(propvent_cmd(*mon_args), env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sim = subprocess.Popen(propvent_cmd("sim", "--condition", "3", "--rate", str(rate), "--batch", str(batch), "--duration",
                                 str(duration), "--thrusters", str(thrusters), "--connect", ep, "--wait-monitor", "60",
                                 "--watch-state"),
                            env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     s_out, s_err = sim.communicate(timeout=duration + 180)
     m_out, m_err = mon.communicate(timeout=120)
-    s, m = _last_json(s_out, "sim"), _last_json(m_out, "monitor")
+    s, m = last_json(s_out, "sim"), last_json(m_out, "monitor")
     if not s or not m:
         raise RuntimeError(f"bench run rate {rate} x{thrusters} failed:\nsim: {s_err[-2000:]}\nmonitor: {m_err[-2000:]}")
     expected = int(round(rate * duration)) * thrusters
@@ -84,7 +74,7 @@ def run_echo(rate, duration):
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     s_out, s_err = src.communicate(timeout=duration + 120)
     e_out, _ = echo.communicate(timeout=60)
-    s, e = _last_json(s_out, "source"), _last_json(e_out, "echo")
+    s, e = last_json(s_out, "source"), last_json(e_out, "echo")
     if not s or not e:
         raise RuntimeError(f"echo baseline failed: {s_err[-2000:]}")
     return {"rate_hz": rate, "one_way_us": e["one_way_us"], "round_trip_us": s["round_trip_us"], "lost": s["lost"],

@@ -18,7 +18,8 @@ from pathlib import Path
 from propvent import config, net
 
 
-def _cmd(*args):
+def propvent_cmd(*args):
+    """argv running a propvent subcommand with this interpreter (a separate process)."""
     return [sys.executable, "-m", "propvent.cli", *args]
 
 
@@ -44,7 +45,8 @@ def _summary_text(mon: dict, sim: dict, rrd) -> str:
     return "\n".join(lines)
 
 
-def _last_json(text: str, key: str) -> dict:
+def last_json(text: str, key: str) -> dict:
+    """The last JSON line of a process output that holds `key`, as {key: ...}[key]; {} if none."""
     for line in reversed(text.strip().splitlines()):
         if line.startswith("{") and key in line:
             try:
@@ -69,10 +71,10 @@ def main(a) -> int:
     common = ["--connect", endpoint, "--vessel", a.vessel, "--thruster", a.thruster]
     if a.zenoh_config:
         common += ["--zenoh-config", a.zenoh_config]
-    mon = subprocess.Popen(_cmd("monitor", "--model", a.model, "--strategy", a.strategy, "--rerun", rrd,
+    mon = subprocess.Popen(propvent_cmd("monitor", "--model", a.model, "--strategy", a.strategy, "--rerun", rrd,
                                 "--summary-json", str(summary_file), *common),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sim = subprocess.Popen(_cmd("sim", "--condition", a.condition, "--duration", str(a.duration), "--sea", a.sea,
+    sim = subprocess.Popen(propvent_cmd("sim", "--condition", a.condition, "--duration", str(a.duration), "--sea", a.sea,
                                 "--seed", str(a.seed), "--wait-monitor", "60", *common),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     print(f"propvent demo: plant (condition {a.condition}, {a.sea} sea) and monitor ({a.strategy}) "
@@ -97,8 +99,8 @@ def main(a) -> int:
     finally:
         signal.signal(signal.SIGINT, old)
         router.close()
-    sim_stats = _last_json(sim_out, "sim")
-    mon_stats = json.loads(summary_file.read_text()) if summary_file.exists() else _last_json(mon_out, "monitor")
+    sim_stats = last_json(sim_out, "sim")
+    mon_stats = json.loads(summary_file.read_text()) if summary_file.exists() else last_json(mon_out, "monitor")
     if not mon_stats:
         print("propvent demo: the monitor did not report; its log:\n" + mon_err[-3000:], file=sys.stderr)
         return 1

@@ -29,6 +29,11 @@ def key(prefix: str, vessel: str, thruster: str, topic: str) -> str:
     return f"{prefix}/{vessel}/{thruster}/{topic}"
 
 
+def thruster_names(thruster: str, k: int) -> list[str]:
+    """Thrusters served by one process: `thruster` alone, or <name>1..<name>K (pod1, pod2, ...)."""
+    return [thruster] if k == 1 else [f"{thruster.rstrip('0123456789')}{i + 1}" for i in range(k)]
+
+
 def now_ns() -> int:
     """CLOCK_MONOTONIC in ns: the clock of every t_ns field (one machine, loopback)."""
     return time.monotonic_ns()

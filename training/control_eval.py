@@ -78,6 +78,7 @@ from pathlib import Path
 
 import numpy as np
 
+from plant_sim.plant import KN
 from training.model import jsonable
 
 STRATEGIES = ("never", "identify", "observer", "predict", "oracle")
@@ -86,7 +87,6 @@ FEATURE_STRATEGIES = ("identify", "predict", "observer")
 SEAS = ("regular", "irregular")
 DEFAULT_DURATION = 120.0   # s per condition and run; see the measured cost in the module report
 DEFAULT_WARMUP = 5.0       # s, strategies run but are not acted upon
-KN = 0.514444              # m/s per knot
 COUNT_KEYS = ("switches", "ineffective", "full_events", "late", "missed", "prearmed")
 MEAN_KEYS = ("power_sd_pct", "power_ptp_pct", "overshoot_pct", "thrust_kN", "power_mean_pct", "speed_kn")
 

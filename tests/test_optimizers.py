@@ -185,3 +185,38 @@ def test_nan_is_stored_as_inf():
     assert r.n_fits == 30 and math.isfinite(r.best_value)
     bad = [t for t in _complete(r.study) if t.params["depth"] == 2]
     assert bad and all(t.value == math.inf and t.user_attrs["nan"] for t in bad)
+
+
+def _tuning_file(tmp_path, runs, validation_rows=10000):
+    import json
+    recs = [{"optimizer": "xgboost-default", "seed": 0, "best_params": {"n_estimators": 1, "max_depth": 1},
+             "best_validation": 0.0}]  # the baseline is never a candidate
+    recs += [{"optimizer": o, "seed": s, "best_validation": v, "best_params": {"n_estimators": n, "max_depth": d}}
+             for o, s, v, n, d in runs]
+    p = tmp_path / "tuning.json"
+    p.write_text(json.dumps({"runs": recs, "validation_rows": validation_rows}))
+    return p
+
+
+def test_shipped_configuration_one_se_cheapest(tmp_path):
+    from training.tune import best_from_tuning
+    # e = 0.05, n = 10000 -> SE = sqrt(0.05 * 0.95 / 10000) = 0.00218
+    p = _tuning_file(tmp_path, [("ga", 0, 0.0500, 300, 10), ("pso", 1, 0.0520, 100, 4),
+                                ("poa", 2, 0.0515, 50, 10), ("tpe", 3, 0.0530, 20, 2)])
+    best = best_from_tuning(p, "best")
+    assert (best["optimizer"], best["selection"]["rule"]) == ("ga", "best")
+    pick = best_from_tuning(p, "one_se_cheapest")
+    assert pick["optimizer"] == "pso"       # cost 400 < 500 (poa); tpe (cost 40) lies outside one SE
+    assert abs(pick["selection"]["standard_error"] - np.sqrt(0.05 * 0.95 / 10000)) < 1e-12
+    assert pick["selection"]["candidates"] == 3
+    with pytest.raises(ValueError, match="selection must be"):
+        best_from_tuning(p, "smallest")
+
+
+def test_shipped_configuration_needs_validation_rows(tmp_path):
+    from training.tune import best_from_tuning
+    p = _tuning_file(tmp_path, [("ga", 0, 0.05, 300, 10)], validation_rows=None)
+    with pytest.raises(ValueError, match="validation_rows"):
+        best_from_tuning(p, "one_se_cheapest")
+    with pytest.raises(FileNotFoundError, match="propvent tune"):
+        best_from_tuning(tmp_path / "missing.json")

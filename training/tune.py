@@ -116,7 +116,7 @@ def tune_main(a):
     path = Path(a.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     out = {"seas": seas, "split": a.split, "fitness": a.fitness, "budget": budget, "seeds": seeds,
-           "verification_conditions": verif, "jobs": jobs, "nthread": nthread, "complete": False,
+           "verification_conditions": verif, "validation_rows": int(va.sum()), "jobs": jobs, "nthread": nthread, "complete": False,
            "runs": [baseline_record(seas, a.split, a.fitness, s, nthread) for s in seeds]}
 
     def save():  # after every run, so a partial result is readable and a killed run resumes from its studies
@@ -137,25 +137,59 @@ def tune_main(a):
     return 0
 
 
-def best_from_tuning(path) -> dict:
-    """The run with the lowest validation fitness (never the verification score)."""
+def model_cost(params) -> int:
+    """Node visits per class per sample: trees per class x depth (what one prediction costs)."""
+    return int(params["n_estimators"]) * int(params["max_depth"])
+
+
+def best_from_tuning(path, selection: str | None = None) -> dict:
+    """The tuning run that ships, chosen on validation fitness only (never the verification score).
+
+    selection (configs/training.toml [default_model]): "best" = lowest validation fitness;
+    "one_se_cheapest" = the cheapest run (`model_cost`) within one binomial standard error of the
+    lowest. Returns the run's record with "selection" added (rule, threshold, standard error).
+    """
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p} not found: run `propvent tune` first, or train with --default-hyper")
-    runs = [r for r in json.loads(p.read_text())["runs"] if r["optimizer"] != "xgboost-default"]
+    res = json.loads(p.read_text())
+    runs = [r for r in res["runs"] if r["optimizer"] != "xgboost-default"]
     if not runs:
         raise ValueError(f"{p} holds no tuning runs")
-    return min(runs, key=lambda r: r["best_validation"])
+    selection = selection or data.training_config()["default_model"]["selection"]
+    best = min(runs, key=lambda r: r["best_validation"])
+    if selection == "best":
+        return {**best, "selection": {"rule": "best"}}
+    if selection != "one_se_cheapest":
+        raise ValueError(f"configs/training.toml [default_model] selection must be 'best' or 'one_se_cheapest', "
+                         f"not {selection!r}")
+    n = res.get("validation_rows")
+    if not n:
+        raise ValueError(f"{p} does not record validation_rows (made by an older `propvent tune`): re-run "
+                         f"`propvent tune`, or set selection = \"best\" in configs/training.toml")
+    e = best["best_validation"]
+    se = float(np.sqrt(e * (1.0 - e) / n))
+    ok = [r for r in runs if r["best_validation"] <= e + se]
+    pick = min(ok, key=lambda r: (model_cost(r["best_params"]), r["best_validation"]))
+    return {**pick, "selection": {"rule": "one_se_cheapest", "lowest_validation": e, "standard_error": se,
+                                  "threshold": e + se, "candidates": len(ok), "cost": model_cost(pick["best_params"]),
+                                  "cost_of_lowest": model_cost(best["best_params"])}}
 
 
 def train_main(a):
     cfg = data.training_config()
     seas = tuple(a.seas.split(","))
+    sel = None
     if a.params:
         hyper, source = json.loads(a.params), "--params"
     elif a.from_tuning:
         best = best_from_tuning(a.from_tuning)
-        hyper, source = best["best_params"], f"{a.from_tuning}: {best['optimizer']} seed {best['seed']} (lowest validation fitness)"
+        sel = best["selection"]
+        why = ("lowest validation fitness" if sel["rule"] == "best" else
+               f"cheapest of {sel['candidates']} runs within one standard error ({sel['standard_error']:.5f}) of the "
+               f"lowest validation fitness {sel['lowest_validation']:.5f}: {sel['cost']} vs {sel['cost_of_lowest']} "
+               f"node visits per class")
+        hyper, source = best["best_params"], f"{a.from_tuning}: {best['optimizer']} seed {best['seed']} ({why})"
     else:
         hyper, source = dict(XGB_DEFAULTS), "XGBoost defaults"
     rows, train_rows, tr, va, verif, info = prepare(seas, "time", cfg)
@@ -171,6 +205,7 @@ def train_main(a):
         "label_thresholds": plant["ventilation"], "plant_config_hash": config.digest(plant),
         "datasets": info["datasets"], "seas": seas, "verification_conditions_excluded": verif,
         "training_rows": int(len(train_rows)), "hyperparameters": hyper, "hyperparameter_source": source,
+        "hyperparameter_selection": sel,
         "xgboost": cfg["xgboost"], "seed": a.seed, "metrics": {"time_block_validation": val},
     }
     path = model.save_model(booster, a.out or a.name, manifest)
@@ -199,7 +234,7 @@ def add_parser(sub, rt):
     p.add_argument("--name", default="default")
     p.add_argument("--out", default=None, help="path of the .ubj (default models/<name>.ubj)")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--from-tuning", default=None, help="reports/tuning.json: take the lowest validation fitness")
+    g.add_argument("--from-tuning", default=None, help="reports/tuning.json: pick by configs/training.toml [default_model] selection")
     g.add_argument("--params", default=None, help="hyperparameters as JSON")
     p.add_argument("--seas", default="regular,irregular")
     p.add_argument("--seed", type=int, default=0)

@@ -1,16 +1,19 @@
-"""Per-call cost of one-row classification: XGBoost inplace_predict vs the ONNX path.
+"""Per-call cost of one-row classification: XGBoost inplace_predict vs the compiled and ONNX paths.
 
-    python -m monitor.bench_classifier [--calls 5000] [--depth 4] [--rounds 50 200] [--cpu 1]
+    python -m monitor.bench_classifier [--calls 5000] [--depth 4] [--rounds 50 200] [--cpu 1] [--gap-ms 1]
 
 Trains synthetic multi:softprob models (4 features, 4 classes, nthread=1) and times single-row
 calls with time.perf_counter_ns, GC disabled during each loop. Rows cycle through 1000 different
-inputs. Timing noise on the 2-vCPU VM is large: compare medians and p90 within one run.
+inputs. With --gap-ms the loop sleeps between calls as the monitor does between 1 kHz samples, so
+the numbers include the cold-cache cost of waking up. Timing noise on the 2-vCPU VM is large:
+compare medians and p90 within one run.
 
 Rows:
   xgb inplace_predict   Booster.inplace_predict(row.reshape(1, -1)), nthread=1 (the raw baseline)
   Classifier[xgboost]   the fallback backend through the Classifier API
   ort session.run       onnxruntime InferenceSession.run with a feed dict (for reference)
-  Classifier[onnx]      the default backend: pre-bound io_binding, what the monitor pays
+  Classifier[onnx]      pre-bound io_binding (the backend without a C compiler)
+  compiled one          Classifier[compiled].predict_proba_one(list): what the monitor pays
 """
 from __future__ import annotations
 
@@ -41,8 +44,8 @@ def train(rounds: int, depth: int) -> xgb.Booster:
     return xgb.train(params, xgb.DMatrix(X, y), rounds)
 
 
-def time_calls(fn, rows: np.ndarray, calls: int, warmup: int = 300) -> tuple[float, float]:
-    """(median, p90) microseconds per fn(row) call."""
+def time_calls(fn, rows: np.ndarray, calls: int, warmup: int = 300, gap_s: float = 0.0) -> tuple[float, float]:
+    """(median, p90) microseconds per fn(row) call, sleeping gap_s between calls."""
     n = len(rows)
     for i in range(warmup):
         fn(rows[i % n])
@@ -56,6 +59,8 @@ def time_calls(fn, rows: np.ndarray, calls: int, warmup: int = 300) -> tuple[flo
             t0 = clock()
             fn(r)
             ts[i] = clock() - t0
+            if gap_s:
+                time.sleep(gap_s)
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -63,14 +68,15 @@ def time_calls(fn, rows: np.ndarray, calls: int, warmup: int = 300) -> tuple[flo
     return float(np.median(us)), float(np.percentile(us, 90))
 
 
-def bench(rounds: int, depth: int, calls: int) -> list[tuple[str, float, float]]:
+def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple[str, float, float]]:
     booster = train(rounds, depth)
     booster.set_param({"nthread": 1})
     rows = list(_data(1000, seed=1)[0])
 
     onnx_clf = Classifier(booster, backend="onnx")
     xgb_clf = Classifier(booster, backend="xgboost")
-    runner = onnx_clf._onnx
+    compiled_clf = Classifier(booster, backend="compiled")
+    runner = onnx_clf._fast
     sess, in_name, prob_name = runner.session, runner.input_name, runner.prob_name
     buf = np.zeros((1, N_FEATURES), np.float32)
 
@@ -78,16 +84,21 @@ def bench(rounds: int, depth: int, calls: int) -> list[tuple[str, float, float]]
         buf[0] = r
         return sess.run([prob_name], {in_name: buf})[0][0]
 
+    lists = [r.tolist() for r in rows]
+    few = max(calls // 3, 500)
     out = []
     out.append(("xgb inplace_predict", *time_calls(lambda r: booster.inplace_predict(r.reshape(1, -1)),
-                                                   rows, max(calls // 3, 500))))
-    out.append(("Classifier[xgboost]", *time_calls(xgb_clf.predict_proba, rows, max(calls // 3, 500))))
-    out.append(("ort session.run", *time_calls(ort_run, rows, calls)))
-    out.append(("Classifier[onnx]", *time_calls(onnx_clf.predict_proba, rows, calls)))
+                                                   rows, few, gap_s=gap_s)))
+    out.append(("Classifier[xgboost]", *time_calls(xgb_clf.predict_proba, rows, few, gap_s=gap_s)))
+    out.append(("ort session.run", *time_calls(ort_run, rows, calls, gap_s=gap_s)))
+    out.append(("Classifier[onnx]", *time_calls(onnx_clf.predict_proba, rows, calls, gap_s=gap_s)))
+    out.append(("compiled one", *time_calls(compiled_clf.predict_proba_one, lists, calls, gap_s=gap_s)))
 
     X = np.stack(rows)
-    err = float(np.max(np.abs(onnx_clf.predict_proba(X) - booster.inplace_predict(X))))
-    out.append((f"(onnx max |dp| on 1000 rows = {err:.2g})", float("nan"), float("nan")))
+    ref = booster.inplace_predict(X)
+    for name, clf in (("onnx", onnx_clf), ("compiled", compiled_clf)):
+        err = float(np.max(np.abs(clf.predict_proba(X) - ref)))
+        out.append((f"({name} max |dp| on 1000 rows = {err:.2g})", float("nan"), float("nan")))
     return out
 
 
@@ -97,15 +108,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--depth", type=int, default=4, help="max_depth of the trees")
     ap.add_argument("--rounds", type=int, nargs="+", default=[50, 200])
     ap.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
+    ap.add_argument("--gap-ms", type=float, default=0.0, help="sleep between calls (1 = a 1 kHz monitor)")
     args = ap.parse_args(argv)
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})   # before xgboost/onnxruntime start threads
 
     print(f"single-row predict_proba, {N_FEATURES} features, {N_CLASSES} classes, "
-          f"max_depth {args.depth}, per-call microseconds")
+          f"max_depth {args.depth}, per-call microseconds, {args.gap_ms:g} ms between calls")
     print(f"{'rounds':>6} {'trees':>5}  {'path':<24} {'median':>8} {'p90':>8}")
     for rounds in args.rounds:
-        for name, med, p90 in bench(rounds, args.depth, args.calls):
+        for name, med, p90 in bench(rounds, args.depth, args.calls, args.gap_ms / 1e3):
             if np.isnan(med):
                 print(f"{'':>6} {'':>5}  {name}")
             else:

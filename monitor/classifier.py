@@ -2,22 +2,31 @@
 
 The model is an XGBoost Booster (objective ``multi:softprob``, classes = ventilation states
 1..K encoded 0..K-1, K = 4 in propvent) saved as ``models/<name>.ubj``. The monitor calls
-:meth:`Classifier.predict_proba` once per sample at 1 kHz, so a single-row call must cost well
+:meth:`Classifier.predict_proba_one` once per sample at 1 kHz, so a single-row call must cost well
 under 50 us. XGBoost's own ``inplace_predict`` has ~90 us of fixed per-call set-up plus ~0.4 us per
-tree (~150 us at 50 rounds x 4 classes, 350-550 us at 200 x 4 here), so the default backend is the
-same trees converted to ONNX (onnxmltools) and run by onnxruntime on one thread through a
-pre-bound I/O binding: ~10-15 us at 50 x 4 and ~35-40 us at 200 x 4 on this 2-vCPU VM
-(``python -m monitor.bench_classifier``).
+tree (~150 us at 50 rounds x 4 classes, 350-550 us at 200 x 4 here). Two exact faster paths:
+
+- "compiled": the trees turned into C by tl2cgen (Treelite), compiled with the system C compiler
+  once per model and cached (``$PROPVENT_CACHE`` or ``~/.cache/propvent``), called through ctypes
+  with pre-bound buffers and no numpy on the way: ~6 us per call warm, ~25 us after a 1 ms sleep.
+- "onnx": the trees converted to ONNX (onnxmltools), run by onnxruntime on one thread through a
+  pre-bound I/O binding: ~15-20 us warm, ~75 us after a 1 ms sleep (its call path is long, and a
+  process that sleeps between 1 kHz samples wakes with cold caches on this VM).
+
+"auto" takes compiled, else onnx, else XGBoost (``python -m monitor.bench_classifier``). tl2cgen 1.0
+bundles Treelite 4.1 and prints a "newer Treelite version" notice when it compiles a model read by
+Treelite 4.8 (needed for XGBoost 3's per-class base_score); the load-time check below covers it.
 
 Exactness. XGBoost stores split thresholds and leaf values as float32 and compares float32
 features (``x < threshold`` goes left, NaN follows the learned default direction); the ONNX
-``TreeEnsembleClassifier`` does the same (BRANCH_LT, float32 inputs, missing_value_tracks_true),
-so paths are identical and probabilities differ only by float rounding in the sums and the
-softmax (~5e-7 measured). Inputs are cast to float32 on the way in (XGBoost does the same cast
-internally, so float64 callers see the same answers from both backends). Every ONNX conversion
-is checked against ``inplace_predict`` at load time on probe rows placed exactly on, just below
-and between the model's split thresholds (plus NaNs); a disagreement above ``VERIFY_ATOL``
-makes ``backend="onnx"`` raise and ``backend="auto"`` fall back to XGBoost with a warning.
+``TreeEnsembleClassifier`` does the same (BRANCH_LT, float32 inputs, missing_value_tracks_true)
+and so does tl2cgen's C (``fvalue < (float)threshold``, a missing flag per feature), so paths are
+identical and probabilities differ only by float rounding in the sums and the softmax (~1e-6
+measured). Inputs are cast to float32 on the way in (XGBoost does the same cast internally, so
+float64 callers see the same answers from every backend). Every fast path is checked against
+``inplace_predict`` at load time on probe rows placed exactly on, just below and between the
+model's split thresholds (plus NaNs); a disagreement above ``VERIFY_ATOL`` makes that backend
+raise and ``backend="auto"`` try the next one with a warning.
 
 Converter pitfalls handled here (onnxmltools 1.16, XGBoost 3.x):
 - XGBoost >= 3.1 saves ``base_score`` as a vector string, one intercept per class
@@ -35,9 +44,12 @@ An instance is not thread-safe: the single-row path reuses one input and one out
 """
 from __future__ import annotations
 
+import ctypes
+import hashlib
 import json
 import logging
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -47,9 +59,11 @@ from propvent.config import ROOT
 
 log = logging.getLogger(__name__)
 
-BACKENDS = ("auto", "onnx", "xgboost")
+BACKENDS = ("auto", "compiled", "onnx", "xgboost")
 MODELS_DIR = Path(os.environ.get("PROPVENT_MODELS", ROOT / "models"))
-VERIFY_ATOL = 1e-5          # max |p_onnx - p_xgboost| accepted at load time
+CACHE_DIR = Path(os.environ.get("PROPVENT_CACHE", Path.home() / ".cache" / "propvent")) / "classifiers"
+C_COMPILER = "gcc"
+VERIFY_ATOL = 1e-5          # max |p_fast - p_xgboost| accepted at load time
 _N_PROBE = 512              # probe rows for the load-time check
 
 
@@ -108,18 +122,20 @@ def booster_to_onnx(booster: xgb.Booster, n_features: int):
         booster, initial_types=[("input", FloatTensorType([None, n_features]))])
 
 
-def _probe_rows(onnx_model, n_features: int, n: int = _N_PROBE, seed: int = 0) -> np.ndarray:
+def _thresholds(booster: xgb.Booster, n_features: int) -> list[list[float]]:
+    """Split thresholds per feature, read from the model itself (backend-independent)."""
+    trees = json.loads(bytes(booster.save_raw("json")))["learner"]["gradient_booster"]["model"]["trees"]
+    out: list[list[float]] = [[] for _ in range(n_features)]
+    for t in trees:
+        for fid, val, left in zip(t["split_indices"], t["split_conditions"], t["left_children"]):
+            if left != -1:
+                out[fid].append(val)
+    return out
+
+
+def _probe_rows(thresholds: list[list[float]], n_features: int, n: int = _N_PROBE, seed: int = 0) -> np.ndarray:
     """float32 rows with features on, just below and between the model's split thresholds."""
     rng = np.random.default_rng(seed)
-    thresholds: list[list[float]] = [[] for _ in range(n_features)]
-    for node in onnx_model.graph.node:
-        if node.op_type != "TreeEnsembleClassifier":
-            continue
-        att = {a.name: a for a in node.attribute}
-        for fid, val, mode in zip(att["nodes_featureids"].ints, att["nodes_values"].floats,
-                                  att["nodes_modes"].strings):
-            if mode != b"LEAF":
-                thresholds[fid].append(val)
     X = rng.normal(size=(n, n_features)).astype(np.float32)
     for j, thr in enumerate(thresholds):
         if not thr:
@@ -132,6 +148,66 @@ def _probe_rows(onnx_model, n_features: int, n: int = _N_PROBE, seed: int = 0) -
         X[:, j] = np.where(kind == 0, pick, np.where(kind == 1, below, between))
     X[rng.random(X.shape) < 0.05] = np.nan
     return X
+
+
+def compiled_library(booster: xgb.Booster) -> Path:
+    """The model's trees as a C shared library (tl2cgen), built once and cached by model content."""
+    import tl2cgen
+    import treelite
+
+    raw = bytes(booster.save_raw("ubj"))
+    path = CACHE_DIR / f"{hashlib.sha256(raw).hexdigest()[:24]}-tl2cgen{tl2cgen.__version__}.so"
+    if path.is_file():
+        return path
+    if shutil.which(C_COMPILER) is None:
+        raise ConversionError(f"no C compiler ({C_COMPILER}) on PATH to compile the trees; install gcc "
+                              f"(Debian: apt install gcc) or use backend='onnx'")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    log.info("compiling the classifier's %d trees to C (first use of this model; cached in %s)",
+             booster.num_boosted_rounds(), path)
+    model = treelite.frontend.from_xgboost_ubjson(raw)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp.so")
+    tl2cgen.export_lib(model, toolchain=C_COMPILER, libpath=tmp, params={"parallel_comp": os.cpu_count() or 1},
+                       verbose=False)
+    os.replace(tmp, path)   # atomic: processes compiling the same model side by side both succeed
+    return path
+
+
+class _CompiledRunner:
+    """tl2cgen's C ``predict(union Entry *row, int pred_margin, float *out)`` through ctypes.
+
+    A row is n_features 4-byte unions (float value, or int -1 = missing); the output accumulates, so
+    it is zeroed before each call. The single-row path uses ctypes arrays and Python floats only."""
+
+    def __init__(self, booster: xgb.Booster, n_features: int, n_classes: int):
+        self.path = compiled_library(booster)
+        lib = ctypes.CDLL(str(self.path))
+        if lib.get_num_feature() != n_features:
+            raise ConversionError(f"{self.path}: compiled for {lib.get_num_feature()} features, model has {n_features}")
+        self._lib = lib                          # keeps the library loaded
+        self._x = (ctypes.c_float * n_features)()
+        self._missing = ctypes.cast(self._x, ctypes.POINTER(ctypes.c_int))
+        self._p = (ctypes.c_float * n_classes)()
+        self._zero = [0.0] * n_classes
+        self._predict = lib.predict
+        self._predict.restype = None
+        self._predict.argtypes = (ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p)
+        self._xa, self._pa = ctypes.addressof(self._x), ctypes.addressof(self._p)
+
+    def one_list(self, x) -> list[float]:
+        self._x[:] = x                       # float32 cast
+        for j, v in enumerate(x):
+            if v != v:                       # NaN -> missing (follows the learned default direction)
+                self._missing[j] = -1
+        self._p[:] = self._zero
+        self._predict(self._xa, 0, self._pa)  # 0: apply the softmax
+        return self._p[:]
+
+    def one(self, x) -> np.ndarray:
+        return np.array(self.one_list(x), np.float32)
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        return np.array([self.one_list(r) for r in np.asarray(X, np.float32).tolist()], np.float32)
 
 
 class _OnnxRunner:
@@ -182,14 +258,15 @@ class _OnnxRunner:
 
 
 class Classifier:
-    """Loads models/<name>.ubj; predict_proba(x) for one row (shape (4,)) or a batch (k,4) -> (4,) / (k,4) probabilities.
+    """Loads models/<name>.ubj; predict_proba(x) for one row (shape (4,)) or a batch (k,4) -> (4,) / (k,4)
+    probabilities; predict_proba_one(x) -> list of 4 floats is the monitor's per-sample path.
 
     booster_or_path: an ``xgboost.Booster``, a path to a saved model, or a bare name resolved as
     ``MODELS_DIR/<name>.ubj`` (``MODELS_DIR`` = ``$PROPVENT_MODELS`` or ``<repo>/models``).
-    backend: "onnx" (raise ConversionError if the exact conversion fails), "xgboost"
-    (``Booster.inplace_predict``, one thread), or "auto" (onnx, else xgboost with a warning).
-    After construction ``backend`` is the backend actually in use and ``fallback_reason`` says
-    why "auto" fell back (None otherwise). Probabilities are float32.
+    backend: "compiled" or "onnx" (raise ConversionError if that exact fast path cannot be built),
+    "xgboost" (``Booster.inplace_predict``, one thread), or "auto" (compiled, else onnx, else xgboost,
+    with a warning). After construction ``backend`` is the backend actually in use and
+    ``fallback_reason`` says why "auto" fell back (None otherwise). Probabilities are float32.
     """
 
     def __init__(self, booster_or_path, backend: str = "auto"):
@@ -202,38 +279,59 @@ class Classifier:
         self._booster = booster.copy()
         self._booster.set_param({"nthread": 1})
         self._row_shape = (self.n_features,)
-        self._onnx: _OnnxRunner | None = None
+        self._fast: _CompiledRunner | _OnnxRunner | None = None
         self.fallback_reason: str | None = None
         self.max_verify_error: float | None = None
-
-        if backend in ("auto", "onnx"):
+        self.backend = "xgboost"
+        reasons = []
+        for name, build in (("compiled", self._build_compiled), ("onnx", self._build_onnx)):
+            if backend not in ("auto", name):
+                continue
             try:
-                self._onnx = self._build_onnx()
-            except Exception as e:  # noqa: BLE001 - any converter/runtime failure means "no onnx"
-                if backend == "onnx":
+                self._fast = self._verified(build())
+                self.backend = name
+                break
+            except Exception as e:  # noqa: BLE001 - any converter/compiler/runtime failure means "not this one"
+                if backend == name:
                     if isinstance(e, ConversionError):
                         raise
-                    raise ConversionError(f"ONNX conversion of {self.source} failed: {e!r}") from e
-                self.fallback_reason = f"{type(e).__name__}: {e}"
-                log.warning("ONNX backend unavailable for %s (%s); falling back to XGBoost "
-                            "inplace_predict (~0.1-0.5 ms per sample)", self.source,
-                            self.fallback_reason)
-        self.backend = "onnx" if self._onnx is not None else "xgboost"
+                    raise ConversionError(f"{name} backend for {self.source} failed: {e!r}") from e
+                reasons.append(f"{name}: {type(e).__name__}: {e}")
+        if reasons:
+            self.fallback_reason = "; ".join(reasons)
+            log.warning("classifier for %s: %s unavailable, using the %s backend", self.source,
+                        self.fallback_reason, self.backend)
+        if self.backend == "xgboost":
+            self._one = lambda x: self._booster.inplace_predict(np.asarray(x, np.float32).reshape(1, -1))[0].tolist()
+        elif self.backend == "onnx":
+            self._one = lambda x: self._fast.one(x).tolist()
+        else:
+            self._one = self._fast.one_list
+
+    def _build_compiled(self) -> _CompiledRunner:
+        return _CompiledRunner(self._booster, self.n_features, self.n_classes)
 
     def _build_onnx(self) -> _OnnxRunner:
-        model = booster_to_onnx(self._booster, self.n_features)
-        runner = _OnnxRunner(model, self.n_features, self.n_classes)
-        # Load-time exactness check, batch and single-row paths, against XGBoost itself.
-        X = _probe_rows(model, self.n_features)
+        return _OnnxRunner(booster_to_onnx(self._booster, self.n_features), self.n_features, self.n_classes)
+
+    def _verified(self, runner):
+        """Load-time exactness check, batch and single-row paths, against XGBoost itself."""
+        X = _probe_rows(_thresholds(self._booster, self.n_features), self.n_features)
         ref = self._booster.inplace_predict(X)
         err = float(np.max(np.abs(runner.batch(X) - ref)))
-        k = 32
-        err1 = float(max(np.max(np.abs(runner.one(X[i]) - ref[i])) for i in range(k)))
+        err1 = float(max(np.max(np.abs(runner.one(X[i]) - ref[i])) for i in range(32)))
         self.max_verify_error = max(err, err1)
         if not self.max_verify_error <= VERIFY_ATOL:       # also catches NaN
-            raise ConversionError(f"ONNX model disagrees with XGBoost by {self.max_verify_error:.3g} "
+            raise ConversionError(f"{type(runner).__name__} disagrees with XGBoost by {self.max_verify_error:.3g} "
                                   f"(> {VERIFY_ATOL}) on probe rows")
         return runner
+
+    def predict_proba_one(self, x) -> list[float]:
+        """One row (a sequence of n_features numbers) -> n_classes probabilities as Python floats.
+        The monitor's per-sample call: no numpy on the compiled path."""
+        if len(x) != self.n_features:
+            raise ValueError(f"expected a row of {self.n_features} features, got {len(x)}")
+        return self._one(x)
 
     def predict_proba(self, x) -> np.ndarray:
         """(n_features,) -> (n_classes,), or (k, n_features) -> (k, n_classes), float32."""
@@ -241,16 +339,16 @@ class Classifier:
         if x.ndim == 1:
             if x.shape != self._row_shape:
                 raise ValueError(f"expected a row of {self.n_features} features, got shape {x.shape}")
-            if self._onnx is not None:
-                return self._onnx.one(x)
+            if self._fast is not None:
+                return self._fast.one(x)
             return self._booster.inplace_predict(x.reshape(1, -1))[0]
         if x.ndim == 2:
             if x.shape[1] != self.n_features:
                 raise ValueError(f"expected (k, {self.n_features}) features, got shape {x.shape}")
             if x.shape[0] == 0:
                 return np.empty((0, self.n_classes), np.float32)
-            if self._onnx is not None:
-                return self._onnx.batch(x)
+            if self._fast is not None:
+                return self._fast.batch(x)
             return self._booster.inplace_predict(x)
         raise ValueError(f"expected shape ({self.n_features},) or (k, {self.n_features}), got {x.shape}")
 

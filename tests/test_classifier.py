@@ -1,4 +1,4 @@
-"""monitor.classifier: the ONNX path must reproduce XGBoost's own probabilities (no timings here)."""
+"""monitor.classifier: the compiled and ONNX paths must reproduce XGBoost's own probabilities (no timings here)."""
 import logging
 
 import numpy as np
@@ -34,10 +34,14 @@ def booster():
     return _train()
 
 
-@pytest.fixture(scope="module")
-def onnx_clf(booster):
-    clf = Classifier(booster, backend="onnx")
-    assert clf.backend == "onnx"
+@pytest.fixture(scope="module", params=["compiled", "onnx"])
+def fast_clf(booster, request, tmp_path_factory):
+    """Each exact fast path; the compiled one builds into a fresh cache directory."""
+    mp = pytest.MonkeyPatch()
+    mp.setattr(clf_mod, "CACHE_DIR", tmp_path_factory.mktemp("cache"))
+    clf = Classifier(booster, backend=request.param)
+    mp.undo()
+    assert clf.backend == request.param
     return clf
 
 
@@ -50,49 +54,56 @@ def rows():
     return X
 
 
-def test_onnx_batch_matches_xgboost(booster, onnx_clf, rows):
+def test_batch_matches_xgboost(booster, fast_clf, rows):
     ref = booster.inplace_predict(rows)
-    got = onnx_clf.predict_proba(rows)
+    got = fast_clf.predict_proba(rows)
     assert got.shape == (len(rows), N_CLASSES)
     np.testing.assert_allclose(got, ref, rtol=0, atol=ATOL)
     np.testing.assert_allclose(got.sum(axis=1), 1.0, atol=1e-5)
 
 
-def test_onnx_single_row_matches_xgboost(booster, onnx_clf, rows):
+def test_single_row_matches_xgboost(booster, fast_clf, rows):
     ref = booster.inplace_predict(rows)
-    got = np.stack([onnx_clf.predict_proba(r) for r in rows])
+    got = np.stack([fast_clf.predict_proba(r) for r in rows])
     assert got.shape == (len(rows), N_CLASSES)
     np.testing.assert_allclose(got, ref, rtol=0, atol=ATOL)
     # float64 rows go through the same float32 cast XGBoost applies internally
-    got64 = np.stack([onnx_clf.predict_proba(r.astype(np.float64)) for r in rows[:100]])
+    got64 = np.stack([fast_clf.predict_proba(r.astype(np.float64)) for r in rows[:100]])
     np.testing.assert_allclose(got64, ref[:100], rtol=0, atol=ATOL)
-    one = onnx_clf.predict_proba(list(map(float, rows[0])))    # plain list works too
+    one = fast_clf.predict_proba(list(map(float, rows[0])))    # plain list works too
     np.testing.assert_allclose(one, ref[0], rtol=0, atol=ATOL)
+    # the monitor's per-sample path: a list of Python floats, same numbers
+    got1 = [fast_clf.predict_proba_one(r.tolist()) for r in rows]
+    assert type(got1[0]) is list and type(got1[0][0]) is float
+    np.testing.assert_allclose(np.array(got1), ref, rtol=0, atol=ATOL)
 
 
-def test_missing_values_follow_default_direction(booster, onnx_clf, rows):
+def test_missing_values_follow_default_direction(booster, fast_clf, rows):
     X = rows.copy()
     X[np.random.default_rng(2).random(X.shape) < 0.2] = np.nan
     ref = booster.inplace_predict(X)
-    np.testing.assert_allclose(onnx_clf.predict_proba(X), ref, rtol=0, atol=ATOL)
-    np.testing.assert_allclose(onnx_clf.predict_proba(X[3]), ref[3], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(fast_clf.predict_proba(X), ref, rtol=0, atol=ATOL)
+    np.testing.assert_allclose(fast_clf.predict_proba(X[3]), ref[3], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(fast_clf.predict_proba_one(X[3].tolist()), ref[3], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(fast_clf.predict_proba_one(rows[3].tolist()), booster.inplace_predict(rows[3:4])[0],
+                               rtol=0, atol=ATOL)   # a missing value does not stick to the next row
 
 
-def test_single_row_result_is_not_a_reused_buffer(onnx_clf, rows):
-    p0 = onnx_clf.predict_proba(rows[0])
+def test_single_row_result_is_not_a_reused_buffer(fast_clf, rows):
+    p0 = fast_clf.predict_proba(rows[0])
     keep = p0.copy()
-    onnx_clf.predict_proba(rows[1])
+    fast_clf.predict_proba(rows[1])
     np.testing.assert_array_equal(p0, keep)
 
 
-def test_load_time_check_ran(onnx_clf):
-    assert onnx_clf.max_verify_error is not None and onnx_clf.max_verify_error <= ATOL
-    assert onnx_clf.fallback_reason is None
+def test_load_time_check_ran(fast_clf):
+    assert fast_clf.max_verify_error is not None and fast_clf.max_verify_error <= ATOL
+    assert fast_clf.fallback_reason is None
 
 
-def test_predict_state(booster, onnx_clf, rows):
+def test_predict_state(booster, fast_clf, rows):
     ref = booster.inplace_predict(rows)
-    states = onnx_clf.predict_state(rows)
+    states = fast_clf.predict_state(rows)
     assert states.shape == (len(rows),)
     assert set(np.unique(states)) <= {1, 2, 3, 4}
     assert len(np.unique(states)) >= 3                   # the model really discriminates
@@ -100,19 +111,31 @@ def test_predict_state(booster, onnx_clf, rows):
     top2 = np.sort(ref, axis=1)[:, -2:]
     clear = (top2[:, 1] - top2[:, 0]) > 1e-4
     np.testing.assert_array_equal(states[clear], ref.argmax(axis=1)[clear] + 1)
-    s = onnx_clf.predict_state(rows[0])
+    s = fast_clf.predict_state(rows[0])
     assert isinstance(s, int) and 1 <= s <= 4
 
 
-def test_round_trip_ubj_file(booster, tmp_path, rows):
+def test_round_trip_ubj_file(booster, tmp_path, rows, monkeypatch):
     path = tmp_path / "vent.ubj"
     booster.save_model(path)
-    for backend in ("auto", "onnx", "xgboost"):
+    monkeypatch.setattr(clf_mod, "CACHE_DIR", tmp_path / "cache")
+    for backend in ("auto", "compiled", "onnx", "xgboost"):
         clf = Classifier(path, backend=backend)
-        assert clf.backend == ("xgboost" if backend == "xgboost" else "onnx")
+        assert clf.backend == ("compiled" if backend == "auto" else backend)
         np.testing.assert_allclose(clf.predict_proba(rows), booster.inplace_predict(rows),
                                    rtol=0, atol=ATOL)
     assert Classifier(str(path), backend="xgboost").source == str(path)
+    assert len(list((tmp_path / "cache").glob("*.so"))) == 1          # compiled once, then cached
+
+
+def test_compiled_needs_a_c_compiler(booster, tmp_path, monkeypatch, caplog):
+    monkeypatch.setattr(clf_mod, "CACHE_DIR", tmp_path)
+    monkeypatch.setattr(clf_mod, "C_COMPILER", "no-such-cc")
+    with pytest.raises(ConversionError, match="no C compiler"):
+        Classifier(booster, backend="compiled")
+    with caplog.at_level(logging.WARNING, logger="monitor.classifier"):
+        clf = Classifier(booster, backend="auto")
+    assert clf.backend == "onnx" and "no C compiler" in clf.fallback_reason
 
 
 def test_bare_name_resolves_in_models_dir(booster, tmp_path, monkeypatch, rows):
@@ -138,11 +161,13 @@ def test_auto_falls_back_with_warning(booster, rows, monkeypatch, caplog):
     def broken(*args, **kwargs):
         raise RuntimeError("converter exploded")
     monkeypatch.setattr(clf_mod, "booster_to_onnx", broken)
+    monkeypatch.setattr(clf_mod, "compiled_library", broken)
     with caplog.at_level(logging.WARNING, logger="monitor.classifier"):
         clf = Classifier(booster, backend="auto")
     assert clf.backend == "xgboost"
     assert "converter exploded" in clf.fallback_reason
-    assert any("falling back" in r.message for r in caplog.records)
+    assert any("using the xgboost backend" in r.message for r in caplog.records)
+    np.testing.assert_allclose(clf.predict_proba_one(rows[0].tolist()), booster.inplace_predict(rows[:1])[0], atol=0)
     np.testing.assert_array_equal(clf.predict_proba(rows[:5]), booster.inplace_predict(rows[:5]))
     with pytest.raises(ConversionError):
         Classifier(booster, backend="onnx")
@@ -162,26 +187,31 @@ def test_inexact_conversion_is_rejected(booster, monkeypatch):
     monkeypatch.setattr(clf_mod, "booster_to_onnx", shifted)
     with pytest.raises(ConversionError, match="disagrees"):
         Classifier(booster, backend="onnx")
+    monkeypatch.setattr(clf_mod, "C_COMPILER", "no-such-cc")
     assert Classifier(booster, backend="auto").backend == "xgboost"
 
 
-def test_feature_names_do_not_block_conversion(rows):
+@pytest.mark.parametrize("backend", ["compiled", "onnx"])
+def test_feature_names_do_not_block_conversion(rows, backend, tmp_path, monkeypatch):
+    monkeypatch.setattr(clf_mod, "CACHE_DIR", tmp_path)
     b = _train(rounds=20, max_depth=3, feature_names=["omega", "current", "q", "h"])
-    clf = Classifier(b, backend="onnx")
+    clf = Classifier(b, backend=backend)
     np.testing.assert_allclose(clf.predict_proba(rows), b.inplace_predict(rows), rtol=0, atol=ATOL)
     assert b.feature_names == ["omega", "current", "q", "h"]       # caller's Booster untouched
 
 
-def test_bad_inputs(onnx_clf, booster):
+def test_bad_inputs(fast_clf, booster):
     with pytest.raises(ValueError):
-        onnx_clf.predict_proba(np.zeros(3))
+        fast_clf.predict_proba(np.zeros(3))
     with pytest.raises(ValueError):
-        onnx_clf.predict_proba(np.zeros(1))                # would broadcast silently otherwise
+        fast_clf.predict_proba(np.zeros(1))                # would broadcast silently otherwise
     with pytest.raises(ValueError):
-        onnx_clf.predict_proba(np.zeros((2, 5)))
+        fast_clf.predict_proba(np.zeros((2, 5)))
     with pytest.raises(ValueError):
-        onnx_clf.predict_proba(np.zeros((1, 2, 4)))
-    assert onnx_clf.predict_proba(np.zeros((0, 4))).shape == (0, N_CLASSES)
+        fast_clf.predict_proba(np.zeros((1, 2, 4)))
+    assert fast_clf.predict_proba(np.zeros((0, 4))).shape == (0, N_CLASSES)
+    with pytest.raises(ValueError, match="4 features"):
+        fast_clf.predict_proba_one([0.0, 1.0, 2.0])
     with pytest.raises(ValueError):
         Classifier(booster, backend="tl2cgen")
 

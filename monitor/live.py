@@ -1,10 +1,16 @@
 """`propvent monitor`: the live monitor beside the plant (or a drive), over Zenoh.
 
-Receives motor samples in its own loop (the Zenoh callback only queues the bytes), checks sequence
-numbers, runs the same FeaturePipeline as training, the classifier and the switching strategy per
+Receives motor samples in its own loop, checks sequence numbers, runs the same FeaturePipeline as training, the classifier and the switching strategy per
 sample, publishes commands on .../cmd and its state on .../state, declares a liveliness token, and
 logs everything to Rerun in batches. Malformed, duplicate, out-of-order and NaN samples are counted,
 logged and skipped: they never crash the monitor and never produce a command.
+
+Two ways to receive (configs/runtime.toml [monitor] receive, or --receive):
+- "block": Zenoh callbacks only queue the bytes and the loop waits on that queue; CPU in proportion
+  to the load. On this VM a process that sleeps between 1 kHz samples wakes with cold caches and
+  every stage costs several times its warm cost (README, Benchmarks).
+- "spin": the loop polls Zenoh's FIFO channels without sleeping: warm caches and the shortest
+  latency, at the price of one busy core per monitor process (pin it: PROPVENT_CPU).
 """
 from __future__ import annotations
 
@@ -109,8 +115,8 @@ class Monitor:
         feats = self.pipeline.update(i_abc, rpm, s["mode"])
         w, dw, i, di, _ = feats
         tb = time.perf_counter_ns()
-        p = self.classifier.predict_proba(np.array(feats, dtype=np.float32))
-        state = int(np.argmax(p)) + 1
+        p = self.classifier.predict_proba_one(feats)
+        state = p.index(max(p)) + 1
         tc = time.perf_counter_ns()
         if self.strategy_name == "observer":
             mode = self.strategy.update(s["t_sim"], i, w)
@@ -230,6 +236,52 @@ class Monitor:
         return count
 
 
+class CallbackInbox:
+    """receive = "block": Zenoh callbacks only queue (kind, k, bytes); `get` waits up to 50 ms."""
+
+    def __init__(self, session, routes):
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.subscribers = [session.declare_subscriber(key, lambda s, kind=kind, k=k: self._q.put((kind, k, s.payload.to_bytes())))
+                            for key, kind, k in routes]
+
+    def get(self):
+        try:
+            return self._q.get(timeout=0.05)
+        except queue.Empty:
+            return None
+
+    def get_nowait(self):
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+
+class ChannelInbox:
+    """receive = "spin": one Zenoh FIFO channel per key, polled round-robin; `get` never sleeps."""
+
+    def __init__(self, session, routes, capacity=65536):
+        import zenoh
+        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)) for key, _, _ in routes]
+        self._polls = [(kind, k, sub.try_recv) for (_, kind, k), sub in zip(routes, self.subscribers)]
+        self._next = 0
+
+    def get(self):
+        n = len(self._polls)
+        for j in range(n):
+            kind, k, try_recv = self._polls[(self._next + j) % n]
+            s = try_recv()
+            if s is not None:
+                self._next = (self._next + j + 1) % n
+                return kind, k, s.payload.to_bytes()
+        return None
+
+    get_nowait = get
+
+
+INBOXES = {"block": CallbackInbox, "spin": ChannelInbox}
+
+
 def _recorder(a):
     from monitor.recording import Recorder
     if a.rerun:
@@ -242,25 +294,24 @@ def _recorder(a):
 
 
 def run(a) -> dict:
-    """Zenoh loop: callbacks only queue bytes, this loop processes them; stop on a signal, --duration,
-    idle timeout or when the plant's liveliness token goes away. One Monitor per thruster."""
+    """Zenoh loop: samples come from the inbox (`--receive`), this loop processes them; stop on a signal,
+    --duration, idle timeout or when the plant's liveliness token goes away. One Monitor per thruster."""
     import zenoh
     names = wire.thruster_names(a.thruster, a.thrusters)
     keys = [{t: wire.key(a.prefix, a.vessel, n, t) for t in ("motor", "truth", "cmd", "state", "alive")} for n in names]
-    q: queue.SimpleQueue = queue.SimpleQueue()
     stop = {"flag": False, "plant_gone": 0}
-    decimate = 1 if a.state_every_sample else config.load("strategy.toml")["switching"]["decimate_state"]
+    decimate = config.load("strategy.toml")["switching"]["decimate_state"]
     # the model is loaded and checked before any network I/O, so a wrong model fails fast and clearly
     mons = [Monitor(a.model, a.strategy, None, decimate_state=decimate) for _ in keys]
     rec = _recorder(a)
     mons[0].recorder = rec
     session = net.open_session(a.zenoh_config, a.listen, a.connect)
-    subs = []
     for k, key in enumerate(keys):
         mons[k].publish_cmd = session.declare_publisher(key["cmd"]).put
         mons[k].publish_state = session.declare_publisher(key["state"]).put
-        subs.append(session.declare_subscriber(key["motor"], lambda s, k=k: q.put((0, k, s.payload.to_bytes()))))
-        subs.append(session.declare_subscriber(key["truth"], lambda s, k=k: q.put((1, k, s.payload.to_bytes()))))
+    inbox = INBOXES[a.receive](session, [(key[t], kind, k) for k, key in enumerate(keys)
+                                         for kind, t in ((0, "motor"), (1, "truth"))])
+    subs = list(inbox.subscribers)
 
     def on_alive(s):
         if s.kind == zenoh.SampleKind.DELETE:
@@ -272,8 +323,9 @@ def run(a) -> dict:
         stop["flag"] = True
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
-    log.info("monitor %s (%d thruster%s): model %s (%s), strategy %s, %s", keys[0]["motor"], len(keys),
-             "s" if len(keys) > 1 else "", mons[0].model_path, mons[0].classifier.backend, a.strategy, a.listen or a.connect)
+    log.info("monitor %s (%d thruster%s): model %s (%s), strategy %s, receive %s, %s", keys[0]["motor"], len(keys),
+             "s" if len(keys) > 1 else "", mons[0].model_path, mons[0].classifier.backend, a.strategy, a.receive,
+             a.listen or a.connect)
     t_start = time.monotonic()
     cpu0 = time.process_time()
     last_data = None
@@ -283,9 +335,8 @@ def run(a) -> dict:
         mons[k].process(payload) if kind == 0 else mons[k].on_truth(payload)
     try:
         while not stop["flag"]:
-            try:
-                item = q.get(timeout=0.05)
-            except queue.Empty:
+            item = inbox.get()
+            if item is None:
                 now = time.monotonic()
                 if (a.duration and now - t_start > a.duration) or stop["plant_gone"]:
                     break
@@ -295,11 +346,8 @@ def run(a) -> dict:
                 continue
             last_data = time.monotonic()
             handle(item)
-        while True:  # drain what already arrived
-            try:
-                handle(q.get_nowait())
-            except queue.Empty:
-                break
+        while (item := inbox.get_nowait()) is not None:  # drain what already arrived
+            handle(item)
     finally:
         wall = max(1e-9, time.monotonic() - t_start)
         cpu = 100.0 * (time.process_time() - cpu0) / wall
@@ -313,6 +361,9 @@ def run(a) -> dict:
         session.close()
         summary = dict(summaries[0])
         summary["cpu_percent"] = cpu
+        summary["receive"] = a.receive
+        # share of the wall time spent in the pipeline stages (in "spin" mode CPU % is ~100 by design)
+        summary["compute_percent"] = 100.0 * sum(sum(m.stage_ns.values()) for m in mons) / 1e9 / wall
         if len(mons) > 1:
             summary["thrusters"] = {n: s for n, s in zip(names, summaries)}
             summary["counts"] = {c: sum(s["counts"][c] for s in summaries) for c in summaries[0]["counts"]}
@@ -346,7 +397,8 @@ def add_parser(sub, rt):
     p.add_argument("--vessel", default=rt["topics"]["vessel"])
     p.add_argument("--thruster", default=rt["topics"]["thruster"])
     p.add_argument("--thrusters", type=int, default=1, help="K thrusters in this process (pod1..podK)")
-    p.add_argument("--state-every-sample", action="store_true", help=argparse.SUPPRESS)  # bench
+    p.add_argument("--receive", choices=tuple(INBOXES), default=rt["monitor"]["receive"],
+                   help="block: wait for samples (default); spin: poll without sleeping, lowest latency, one busy core")
     p.add_argument("--prefix", default=rt["topics"]["prefix"], help=argparse.SUPPRESS)
     p.add_argument("--zenoh-config", default=None)
     g = p.add_mutually_exclusive_group()

@@ -2,8 +2,10 @@
 
 Fixed rate without coordinated omission (REFERENCE.md section 2): sample i is scheduled at
 t0 + i / rate, carries that scheduled time, is never skipped; lateness (send time minus scheduled
-time) is measured and reported separately from losses. Commands are received from a channel in
-this loop, never inside a Zenoh callback; malformed or stale ones are logged and not applied.
+time) is measured and reported separately from losses. A drive sends a sample when it is measured,
+so the plant step for a message is computed `compute_lead` s before it is due and the message is
+sent at its due time. Commands are received from a channel in this loop, never inside a Zenoh
+callback; malformed or stale ones are logged and not applied.
 """
 from __future__ import annotations
 
@@ -21,6 +23,12 @@ from propvent import config, net, wire
 log = logging.getLogger("propvent.sim")
 
 
+def _sleep_until(t_ns: int) -> None:
+    wait = (t_ns - time.monotonic_ns()) / 1e9
+    if wait > 0:
+        time.sleep(wait)
+
+
 class RealtimePlant:
     """Plant + Zenoh I/O for one or more thrusters (one vectorised Plant, one stream per thruster).
     `run(duration)` blocks; `stop()` ends it from a signal. Thruster k is named `thruster` for k = 0
@@ -28,7 +36,7 @@ class RealtimePlant:
 
     def __init__(self, params, condition, sea="regular", seed=0, rate=1000.0, batch=1, vessel="fantasy",
                  thruster="pod1", prefix="propvent", zenoh_config=None, listen=None, connect=None,
-                 max_command_age=1.0, thrusters=1, watch_state=False, truth_every=10):
+                 max_command_age=1.0, thrusters=1, truth_every=10, compute_lead=0.002):
         self.k = int(thrusters)
         self.names = wire.thruster_names(thruster, self.k)
         self.plant = Plant(params, [condition] * self.k, sea, seed, rate)
@@ -39,10 +47,7 @@ class RealtimePlant:
         self.pub_motor = [self.session.declare_publisher(k["motor"]) for k in self.keys]
         self.pub_truth = [self.session.declare_publisher(k["truth"]) for k in self.keys]
         self.sub_cmd = [self.session.declare_subscriber(k["cmd"]) for k in self.keys]
-        # bench: the monitor's output as it arrives back here (its state messages; commands share the path)
-        self.sub_state = [self.session.declare_subscriber(k["state"]) for k in self.keys] if watch_state else []
-        self.back_us: list[float] = []
-        self.cmd_back_us: list[float] = []
+        self.cmd_applied_us: list[float] = []   # sample's scheduled time -> its command applied here
         self.tokens = [self.session.liveliness().declare_token(k["alive"] + "/plant") for k in self.keys]
         self.labelers = [StateLabeler() for _ in self.keys]
         self.truth_every = max(1, int(truth_every))   # truth is not latency-critical: batch it
@@ -54,6 +59,7 @@ class RealtimePlant:
         self._stop = False
         self._t0 = 0
         self._period_ns = 1e9 / rate
+        self._lead_ns = int(compute_lead * 1e9)
 
     def stop(self, *_):
         self._stop = True
@@ -67,7 +73,7 @@ class RealtimePlant:
                     self.stats["commands_rejected"] += 1
                     log.warning("rejected command on %s: %s", self.keys[k]["cmd"], e)
                     continue
-                self.cmd_back_us.append((wire.now_ns() - self._t0 - cmd["sample_seq"] * self._period_ns) / 1e3)
+                self.cmd_applied_us.append((wire.now_ns() - self._t0 - cmd["sample_seq"] * self._period_ns) / 1e3)
                 self.last_cmd_seq[k] = cmd["seq"]
                 if MODES[int(self.plant.target[k])] != cmd["mode"]:
                     self.stats["mode_changes"] += 1
@@ -75,14 +81,6 @@ class RealtimePlant:
                 self.stats["commands_applied"] += 1
                 log.info("%s command seq %d: mode %s (state %d, sample %d)", self.names[k], cmd["seq"], cmd["mode"],
                          cmd["state"], cmd["sample_seq"])
-        for sub in self.sub_state:
-            while (s := sub.try_recv()) is not None:
-                now = wire.now_ns()
-                try:
-                    for st in wire.decode_monitor_state(s.payload.to_bytes()):
-                        self.back_us.append((now - st["t_ns"]) / 1e3)
-                except (wire.WireError, KeyError):
-                    pass
 
     def wait_for_monitor(self, timeout: float) -> bool:
         """Block until a monitor's liveliness token (.../alive/monitor) is seen for every thruster, or timeout s."""
@@ -107,11 +105,10 @@ class RealtimePlant:
         while not self._stop and (total is None or i < total):
             m = self.batch if total is None else min(self.batch, total - i)
             due = t0 + int((i + m - 1) * period_ns)  # a message goes out when its last sample is due
-            wait = (due - time.monotonic_ns()) / 1e9
-            if wait > 0:
-                time.sleep(wait)
+            _sleep_until(due - min(self._lead_ns, int(m * period_ns)))
             self._poll_commands()
             out = self.plant.step(m)
+            motor, truth_out = [], []
             for k in range(self.k):
                 mode = MODES[int(self.plant.target[k])]
                 samples, truths = [], []
@@ -124,14 +121,19 @@ class RealtimePlant:
                     for a, b, st in self.labelers[k].update(seq, lvl):
                         if st in (2, 4):
                             truths.append(wire.resolve(a, b, st))
-                self.pub_motor[k].put(wire.encode_samples(samples))
-                if k == 0:
-                    sent = time.monotonic_ns()
+                motor.append(wire.encode_samples(samples))
                 buf = self.truth_buf[k]
                 buf.extend(truths)
                 if (i + m) % self.truth_every < m or (total is not None and i + m >= total):
-                    self.pub_truth[k].put(wire.pack({"v": wire.VERSION, "batch": buf}))
-                    buf.clear()
+                    truth_out.append((k, wire.pack({"v": wire.VERSION, "batch": buf})))
+                    self.truth_buf[k] = []
+            _sleep_until(due)
+            for k, payload in enumerate(motor):
+                self.pub_motor[k].put(payload)
+                if k == 0:
+                    sent = time.monotonic_ns()
+            for k, payload in truth_out:   # truth is for evaluation: after the motor samples
+                self.pub_truth[k].put(payload)
             late = (sent - due) / 1e3
             self.lateness_us.append(late)
             if late > period_ns / 1e3:
@@ -149,10 +151,9 @@ class RealtimePlant:
         self.stats.update({"lateness_us_p50": float(np.percentile(lat, 50)), "lateness_us_p99": float(np.percentile(lat, 99)),
                            "lateness_us_max": float(lat.max()), "final_mode": MODES[int(self.plant.target[0])],
                            "cpu_percent": 100.0 * (time.process_time() - cpu0) / wall})
-        for name, vals in (("output_back_us", self.back_us), ("command_back_us", self.cmd_back_us)):
-            if vals:
-                v = np.array(vals)
-                self.stats[name] = {"n": len(v), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
+        if self.cmd_applied_us:
+            v = np.array(self.cmd_applied_us)
+            self.stats["command_applied_us"] = {"n": len(v), "p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99))}
         return self.stats
 
     def close(self):
@@ -164,9 +165,10 @@ class RealtimePlant:
 def main(args, params, condition):
     """`propvent sim`: run until --duration or Ctrl-C, then print the stats as one JSON line."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s sim %(levelname)s %(message)s")
+    pub_cfg = config.load("runtime.toml")["publisher"]
     rt = RealtimePlant(params, condition, args.sea, args.seed, args.rate, args.batch, args.vessel, args.thruster,
                        args.prefix, args.zenoh_config, args.listen, args.connect, args.max_command_age,
-                       args.thrusters, args.watch_state, config.load("runtime.toml")["publisher"]["truth_every"])
+                       args.thrusters, pub_cfg["truth_every"], pub_cfg["compute_lead"])
     signal.signal(signal.SIGINT, rt.stop)
     signal.signal(signal.SIGTERM, rt.stop)
     log.info("publishing %s at %g Hz (batch %d), condition %s, %s sea, seed %d", rt.keys[0]["motor"], args.rate,

@@ -4,8 +4,10 @@ For every rate and thruster count: the simulator (pinned to core 0) and the moni
 separate processes over Zenoh on loopback. Measured, all from each sample's *scheduled* time
 (CLOCK_MONOTONIC, one machine, so no coordinated omission):
 - latency to the monitor's output (the monitor's own clock when its output for the sample is out);
-- latency until that output arrives back at the plant (the monitor publishes its state for every
-  sample in the bench; commands travel the same path and are timed too when they occur);
+- latency until that output arrives back at the plant: the monitor runs as deployed, publishing its
+  state every `decimate_state`-th sample (configs/strategy.toml); a probe process beside the plant
+  (core 0) stamps the arrival of those states and of every command (the plant's own loop only sees
+  a command at its next step, reported separately as "command applied");
 - per-stage monitor cost (decode, features, classifier, strategy, publish, logging), CPU % per
   process, losses (sequence gaps);
 - a bare Zenoh echo in the same run (source on core 0, echo on core 1) as the transport baseline.
@@ -15,6 +17,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -33,42 +36,88 @@ def _env(cpu):
     return env
 
 
-def run_pair(rate, thrusters, duration, model, recording=None):
-    """One simulator + monitor run; returns the measured figures."""
+def run_pair(rate, thrusters, duration, model, receive="block", recording=None):
+    """One simulator + monitor run (+ the arrival probe beside the plant); returns the measured figures."""
     ep = f"tcp/127.0.0.1:{net.free_port()}"
     batch = max(1, int(round(rate / 1000.0)))
-    mon_args = ["monitor", "--model", model, "--listen", ep, "--thrusters", str(thrusters), "--state-every-sample",
+    mon_args = ["monitor", "--model", model, "--listen", ep, "--thrusters", str(thrusters), "--receive", receive,
                 "--idle-timeout", "10"]
     if recording:
         mon_args += ["--rerun", recording]
     mon = subprocess.Popen(propvent_cmd(*mon_args), env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    probe = subprocess.Popen([sys.executable, "-m", "propvent.bench", "probe", ep, str(rate)], env=_env(0),
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = subprocess.Popen(propvent_cmd("sim", "--condition", "3", "--rate", str(rate), "--batch", str(batch), "--duration",
-                                str(duration), "--thrusters", str(thrusters), "--connect", ep, "--wait-monitor", "60",
-                                "--watch-state"),
+                                        str(duration), "--thrusters", str(thrusters), "--connect", ep, "--wait-monitor", "60"),
                            env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     s_out, s_err = sim.communicate(timeout=duration + 180)
     m_out, m_err = mon.communicate(timeout=120)
-    s, m = last_json(s_out, "sim"), last_json(m_out, "monitor")
-    if not s or not m:
-        raise RuntimeError(f"bench run rate {rate} x{thrusters} failed:\nsim: {s_err[-2000:]}\nmonitor: {m_err[-2000:]}")
+    probe.terminate()
+    p_out, p_err = probe.communicate(timeout=30)
+    s, m, pr = last_json(s_out, "sim"), last_json(m_out, "monitor"), last_json(p_out, "probe")
+    if not s or not m or not pr:
+        raise RuntimeError(f"bench run rate {rate} x{thrusters} failed:\nsim: {s_err[-2000:]}\nmonitor: {m_err[-2000:]}"
+                           f"\nprobe: {p_err[-2000:]}")
     expected = int(round(rate * duration)) * thrusters
     return {
-        "rate_hz": rate, "thrusters": thrusters, "batch": batch, "duration_s": duration,
+        "rate_hz": rate, "thrusters": thrusters, "receive": receive, "batch": batch, "duration_s": duration,
         "samples_expected": expected, "samples_received": m["counts"]["samples"], "lost": m["counts"]["lost"],
         "missing": expected - m["counts"]["samples"],
         "latency_to_monitor_output_us": m["latency_us"],
-        "latency_back_at_plant_us": s.get("output_back_us"), "command_back_us": s.get("command_back_us"),
+        "latency_back_at_plant_us": pr["state_back_us"], "command_back_us": pr["command_back_us"],
+        "command_applied_us": s.get("command_applied_us"),
         "monitor_compute_us_per_sample": m["compute_us_per_sample"], "stage_us_per_sample": m["stage_us_per_sample"],
         "classifier_backend": m["classifier_backend"],
         "cpu_percent": {"sim": s.get("cpu_percent"), "monitor": m.get("cpu_percent")},
+        "monitor_compute_percent": m.get("compute_percent"),
         "publisher_lateness_us": {"p50": s["lateness_us_p50"], "p99": s["lateness_us_p99"]},
     }
 
 
-def run_echo(rate, duration):
-    """Bare Zenoh baseline: source (core 0) publishes timestamped messages, echo (core 1) republishes them."""
+def _percentiles(v):
+    if not v:
+        return None
+    a = np.asarray(v)
+    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
+
+
+def _probe(ep, rate):
+    """Beside the plant (core 0): time the arrival of the monitor's state and commands for every thruster.
+    Zenoh callbacks only stamp the arrival; this process's main thread sleeps, so they run at once."""
+    rt = config.load("runtime.toml")["topics"]
+    arrivals = []
+    session = net.open_session(connect=ep)
+    subs = [session.declare_subscriber(wire.key(rt["prefix"], rt["vessel"], "*", topic),
+                                       lambda smp, kind=kind: arrivals.append((kind, time.monotonic_ns(), smp.payload.to_bytes())))
+            for kind, topic in ((0, "state"), (1, "cmd"))]
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    while not stop:
+        time.sleep(0.05)
+    for sub in subs:
+        sub.undeclare()
+    session.close()
+    period = 1e9 / rate
+    state_us, cmd_us, t0 = [], [], None
+    for kind, now, b in arrivals:
+        try:
+            if kind == 0:
+                for st in wire.decode_monitor_state(b):
+                    state_us.append((now - st["t_ns"]) / 1e3)
+                    t0 = st["t_ns"] - st["seq"] * period if t0 is None else t0   # the plant's schedule origin
+            elif t0 is not None:
+                cmd = wire.decode_command(b, now=now, max_age_s=1e9)
+                cmd_us.append((now - t0 - cmd["sample_seq"] * period) / 1e3)
+        except (wire.WireError, KeyError):
+            pass
+    print(json.dumps({"probe": {"state_back_us": _percentiles(state_us), "command_back_us": _percentiles(cmd_us)}}), flush=True)
+
+
+def run_echo(rate, duration, receive="block"):
+    """Bare Zenoh baseline: source (core 0) publishes timestamped messages, echo (core 1) republishes them,
+    receiving as the monitor does (`receive`: blocking recv or a spinning try_recv)."""
     ep = f"tcp/127.0.0.1:{net.free_port()}"
-    echo = subprocess.Popen([sys.executable, "-m", "propvent.bench", "echo", ep, str(duration + 30)], env=_env(1),
+    echo = subprocess.Popen([sys.executable, "-m", "propvent.bench", "echo", ep, str(duration + 30), receive], env=_env(1),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     src = subprocess.Popen([sys.executable, "-m", "propvent.bench", "source", ep, str(rate), str(duration)], env=_env(0),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -77,7 +126,7 @@ def run_echo(rate, duration):
     s, e = last_json(s_out, "source"), last_json(e_out, "echo")
     if not s or not e:
         raise RuntimeError(f"echo baseline failed: {s_err[-2000:]}")
-    return {"rate_hz": rate, "one_way_us": e["one_way_us"], "round_trip_us": s["round_trip_us"], "lost": s["lost"],
+    return {"rate_hz": rate, "receive": receive, "one_way_us": e["one_way_us"], "round_trip_us": s["round_trip_us"], "lost": s["lost"],
             "cpu_percent": {"source": s["cpu_percent"], "echo": e["cpu_percent"]}}
 
 
@@ -119,7 +168,7 @@ def _source(ep, rate, duration):
                                  "lost": n - len(seen), "cpu_percent": cpu}}), flush=True)
 
 
-def _echo(ep, timeout):
+def _echo(ep, timeout, receive):
     session = net.open_session(connect=ep)
     sub = session.declare_subscriber("propvent/bench/ping")
     pub = session.declare_publisher("propvent/bench/pong")
@@ -127,7 +176,11 @@ def _echo(ep, timeout):
     cpu0, t0 = time.process_time(), time.monotonic()
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        s = sub.recv()
+        if receive == "spin":
+            while (s := sub.try_recv()) is None:
+                pass
+        else:
+            s = sub.recv()
         b = s.payload.to_bytes()
         if b == b"stop":
             break
@@ -141,32 +194,41 @@ def _echo(ep, timeout):
                                "cpu_percent": cpu}}), flush=True)
 
 
+def _p(d, key="p50"):
+    return float("nan") if not d else d[key]
+
+
 def markdown(res) -> str:
     lines = ["# propvent latency benchmark", "",
              f"Machine: {res['machine']}. Command: `{res['command']}`. Duration {res['duration_s']:g} s per run. "
-             "All latencies from each sample's scheduled time; p50 / p99 in microseconds.", "",
+             "All latencies from each sample's scheduled time; p50 / p99 in microseconds. `receive`: how the "
+             "monitor (and the echo) receive, `block` (wait) or `spin` (poll without sleeping, one busy core).", "",
              "## Bare Zenoh echo (baseline, same run)", "",
-             "| rate Hz | one-way p50 | one-way p99 | round trip p50 | lost |", "|---|---|---|---|---|"]
+             "| rate Hz | receive | one-way p50 | one-way p99 | round trip p50 | lost |", "|---|---|---|---|---|---|"]
     for e in res["echo"]:
-        lines.append(f"| {e['rate_hz']:g} | {e['one_way_us']['p50']:.0f} | {e['one_way_us']['p99']:.0f} | "
+        lines.append(f"| {e['rate_hz']:g} | {e['receive']} | {e['one_way_us']['p50']:.0f} | {e['one_way_us']['p99']:.0f} | "
                      f"{e['round_trip_us']['p50']:.0f} | {e['lost']} |")
-    lines += ["", "## Simulator + monitor", "",
-              "| rate Hz | thrusters | to monitor output p50 / p99 | back at plant p50 / p99 | monitor-added p50 vs echo | "
-              "monitor compute us/sample | classifier us | CPU % sim / monitor | lost | missing |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    echo = {e["rate_hz"]: e for e in res["echo"]}
+    lines += ["", "## Simulator + monitor: latency", "",
+              "| rate Hz | thrusters | receive | to monitor output p50 / p99 | monitor-added p50 vs echo | "
+              "state back at plant p50 / p99 | command back at plant p50 (n) | lost | missing |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    echo = {(e["rate_hz"], e["receive"]): e for e in res["echo"]}
     for r in res["runs"]:
-        lo, bk = r["latency_to_monitor_output_us"], r["latency_back_at_plant_us"] or {"p50": float("nan"), "p99": float("nan")}
-        added = lo["p50"] - echo[r["rate_hz"]]["one_way_us"]["p50"] if r["rate_hz"] in echo else float("nan")
-        lines.append(f"| {r['rate_hz']:g} | {r['thrusters']} | {lo['p50']:.0f} / {lo['p99']:.0f} | {bk['p50']:.0f} / {bk['p99']:.0f} | "
-                     f"{added:+.0f} | {r['monitor_compute_us_per_sample']:.1f} | {r['stage_us_per_sample']['classifier']:.1f} | "
-                     f"{r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f} | {r['lost']} | {r['missing']} |")
-    lines += ["", "Per-stage monitor cost (us per sample):", "",
-              "| rate Hz | thrusters | " + " | ".join(res["runs"][0]["stage_us_per_sample"]) + " |",
-              "|---|---|" + "---|" * len(res["runs"][0]["stage_us_per_sample"])]
+        lo, bk, cmd = r["latency_to_monitor_output_us"], r["latency_back_at_plant_us"], r["command_back_us"]
+        e = echo.get((r["rate_hz"], r["receive"]))
+        added = lo["p50"] - e["one_way_us"]["p50"] if e else float("nan")
+        lines.append(f"| {r['rate_hz']:g} | {r['thrusters']} | {r['receive']} | {lo['p50']:.0f} / {lo['p99']:.0f} | {added:+.0f} | "
+                     f"{_p(bk):.0f} / {_p(bk, 'p99'):.0f} | {_p(cmd):.0f} ({cmd['n'] if cmd else 0}) | {r['lost']} | {r['missing']} |")
+    stages = list(res["runs"][0]["stage_us_per_sample"]) if res["runs"] else []
+    lines += ["", "## Simulator + monitor: cost", "",
+              "| rate Hz | thrusters | receive | monitor compute us/sample | " + " | ".join(stages) +
+              " | CPU % sim / monitor | monitor compute % |", "|---|---|---|---|" + "---|" * len(stages) + "---|---|"]
     for r in res["runs"]:
-        lines.append(f"| {r['rate_hz']:g} | {r['thrusters']} | " + " | ".join(f"{v:.1f}" for v in r["stage_us_per_sample"].values()) + " |")
-    lines += ["", f"**Thrusters at 1 kHz on this machine:** {res['sustained_at_1khz']}", ""]
+        lines.append(f"| {r['rate_hz']:g} | {r['thrusters']} | {r['receive']} | {r['monitor_compute_us_per_sample']:.1f} | "
+                     + " | ".join(f"{v:.1f}" for v in r["stage_us_per_sample"].values())
+                     + f" | {r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f} | {r['monitor_compute_percent']:.0f} |")
+    lines += ["", "Monitor compute % = time in the pipeline stages / wall time (in `spin` mode the CPU % is ~100 by design).",
+              "", f"**Thrusters at 1 kHz on this machine:** {res['sustained_at_1khz']}", ""]
     return "\n".join(lines)
 
 
@@ -174,33 +236,37 @@ def sustained(runs) -> str:
     at1k = [r for r in runs if r["rate_hz"] == 1000]
     if not at1k:
         return "not measured (no 1 kHz run)"
-    ok = [r for r in at1k if r["lost"] == 0 and r["missing"] == 0 and (r["cpu_percent"]["monitor"] or 0) < 90]
+    ok = [r for r in at1k if r["lost"] == 0 and r["missing"] == 0 and (r["monitor_compute_percent"] or 0) < 90
+          and r["latency_to_monitor_output_us"]["p99"] < 1e4]
     best = max((r["thrusters"] for r in ok), default=0)
-    per = max(r["cpu_percent"]["monitor"] / r["thrusters"] for r in at1k)
+    per = max(r["monitor_compute_percent"] / r["thrusters"] for r in at1k)
     sim_per = max((r["cpu_percent"]["sim"] or 0) / r["thrusters"] for r in at1k)
     est = int(90 // max(per, 1e-9))
-    return (f"{best} measured without loss (largest tested count with monitor CPU < 90 %); ~{est} estimated for "
-            f"the monitor alone on its core from its CPU per thruster ({per:.1f} % of a core); the simulator "
-            f"that stands in for the drives costs {sim_per:.1f} % of a core per thruster and is the harness's limit")
+    return (f"{best} measured without loss and with p99 under 10 ms (largest tested count); ~{est} estimated for "
+            f"the monitor alone on its core from its compute per thruster ({per:.1f} % of a core, worst mode); the "
+            f"simulator that stands in for the drives costs {sim_per:.1f} % of a core per thruster and is the "
+            f"harness's limit")
 
 
 def main(a) -> int:
     rates = [float(r) for r in a.rates.split(",")]
     counts = [int(k) for k in a.thrusters.split(",")]
+    modes = a.receive.split(",")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"command": "propvent " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("propvent") else "propvent bench",
            "machine": f"{os.cpu_count()} cores, {os.uname().machine}, Python {sys.version.split()[0]}",
            "duration_s": a.duration, "echo": [], "runs": []}
     for rate in rates:
-        print(f"bench: echo baseline at {rate:g} Hz", flush=True)
-        res["echo"].append(run_echo(rate, a.duration))
-        for k in counts:
-            print(f"bench: simulator + monitor at {rate:g} Hz x {k} thruster(s)", flush=True)
-            try:
-                res["runs"].append(run_pair(rate, k, a.duration, a.model))
-            except RuntimeError as e:
-                print(f"  failed: {e}", file=sys.stderr)
+        for mode in modes:
+            print(f"bench: echo baseline at {rate:g} Hz ({mode})", flush=True)
+            res["echo"].append(run_echo(rate, a.duration, mode))
+            for k in counts:
+                print(f"bench: simulator + monitor at {rate:g} Hz x {k} thruster(s) ({mode})", flush=True)
+                try:
+                    res["runs"].append(run_pair(rate, k, a.duration, a.model, mode))
+                except RuntimeError as e:
+                    print(f"  failed: {e}", file=sys.stderr)
     res["sustained_at_1khz"] = sustained(res["runs"])
     (out / "bench.json").write_text(json.dumps(res, indent=1))
     md = markdown(res)
@@ -214,6 +280,7 @@ def add_parser(sub, rt):
     p.add_argument("--rates", default="100,1000,5000")
     p.add_argument("--thrusters", default="1,4,16")
     p.add_argument("--duration", type=float, default=20.0, help="seconds per run")
+    p.add_argument("--receive", default="block,spin", help="monitor receive modes to measure (block, spin)")
     p.add_argument("--model", default="default")
     p.add_argument("--out", default=str(config.ROOT / "reports" / "bench"))
     p.set_defaults(func=main)
@@ -225,5 +292,7 @@ if __name__ == "__main__":  # helper processes of the echo baseline
     role = sys.argv[1]
     if role == "source":
         _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
+    elif role == "probe":
+        _probe(sys.argv[2], float(sys.argv[3]))
     else:
-        _echo(sys.argv[2], float(sys.argv[3]))
+        _echo(sys.argv[2], float(sys.argv[3]), sys.argv[4])

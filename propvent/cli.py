@@ -73,7 +73,6 @@ def build_parser(argv=None):
     p.add_argument("--batch", type=int, default=rt["publisher"]["batch"], help="samples per message")
     p.add_argument("--max-command-age", type=float, default=rt["publisher"]["max_command_age"])
     p.add_argument("--thrusters", type=int, default=1, help="K thrusters in this process (pod1..podK)")
-    p.add_argument("--watch-state", action="store_true", help=argparse.SUPPRESS)  # bench: time the monitor's output back here
     p.add_argument("--wait-monitor", type=float, default=0.0, metavar="S",
                    help="wait up to S s for a monitor's liveliness token before publishing")
     _sea(p)

@@ -73,10 +73,11 @@ def _wait(proc, timeout):
         return proc.communicate()
 
 
-def test_closed_loop_over_zenoh_with_recording(small_model, endpoint, tmp_path):
+@pytest.mark.parametrize("receive", ["block", "spin"])
+def test_closed_loop_over_zenoh_with_recording(small_model, endpoint, tmp_path, receive):
     rrd = tmp_path / "run.rrd"
     mon = subprocess.Popen(propvent_cmd("monitor", "--model", str(small_model), "--strategy", "identify", "--listen",
-                                        endpoint, "--rerun", str(rrd), "--idle-timeout", "20"),
+                                        endpoint, "--rerun", str(rrd), "--idle-timeout", "20", "--receive", receive),
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = subprocess.Popen(propvent_cmd("sim", "--condition", "3", "--duration", "8", "--connect", endpoint,
                                         "--wait-monitor", "30"),
@@ -126,6 +127,7 @@ def test_closed_loop_over_zenoh_with_recording(small_model, endpoint, tmp_path):
     assert summary["switches"] >= 1 and sim_stats["commands_applied"] == summary["counts"]["commands"]
     assert sim_stats["mode_changes"] >= 1 and sim_stats["commands_rejected"] == 0
     assert summary["accuracy_vs_truth"] is not None
+    assert summary["receive"] == receive and summary["classifier_backend"] == "compiled"
     # live equals replay on the stream the plant actually published (closed loop included)
     motor.sort(key=lambda s: s["seq"])
     booster, _, _ = load_model(small_model)

@@ -87,7 +87,26 @@ def encode_samples(samples: list[dict]) -> bytes:
     return pack({"v": VERSION, "batch": samples})
 
 
+_INF = float("inf")
+
+
 def _check_sample(s) -> dict:
+    """Validate one sample map. The common case (all floats, finite) takes one short path; anything
+    else goes through the field-by-field checks that name what is wrong."""
+    if type(s) is dict and s.get("v", VERSION) == VERSION:
+        g = s.get
+        i = g("i_abc")
+        if (type(g("seq")) is int and type(g("t_ns")) is int and type(i) is list and len(i) == 3
+                and g("mode") in MODES):
+            t, w, a, b, c = g("t_sim"), g("speed_rpm"), i[0], i[1], i[2]
+            if (type(t) is float and type(w) is float and type(a) is float and type(b) is float and type(c) is float
+                    and -_INF < t < _INF and -_INF < w < _INF and -_INF < a < _INF and -_INF < b < _INF
+                    and -_INF < c < _INF):
+                return s
+    return _check_sample_fields(s)
+
+
+def _check_sample_fields(s) -> dict:
     if not isinstance(s, dict):
         raise WireError("batch entry is not a map")
     if s.get("v", VERSION) != VERSION:

@@ -28,12 +28,15 @@ def test_bad_input_is_counted_and_never_commands(small_model):
     mon.process(wire.pack({**good, "speed_rpm": float("nan")}))                   # NaN
     mon.process(wire.pack({**good, "v": 99}))                                     # wrong version
     mon.process(wire.pack({**good, "mode": "sideways"}))                          # bad mode
+    mon.process(wire.pack({**good, "i_abc": [1.0, float("inf"), 0.0]}))           # infinite current
+    mon.process(wire.pack({**good, "seq": True}))                                 # bool is not a sequence number
     mon.process(wire.pack(good))
     mon.process(wire.pack(good))                                                  # duplicate
     mon.process(wire.pack({**good, "seq": 5}))
     mon.process(wire.pack({**good, "seq": 3}))                                    # out of order
     c = mon.counts
-    assert (c["malformed"], c["nan"], c["duplicates"], c["out_of_order"], c["samples"]) == (5, 1, 1, 1, 2)
+    mon.process(wire.pack({**good, "seq": 6, "i_abc": [1, 2, -3], "speed_rpm": 55}))  # integers are numbers too
+    assert (c["malformed"], c["nan"], c["duplicates"], c["out_of_order"], c["samples"]) == (6, 2, 1, 1, 3)
     assert c["lost"] == 4 and c["gaps"] == 1
     assert sent == [] and c["commands"] == 0
 

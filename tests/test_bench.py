@@ -1,0 +1,20 @@
+"""`propvent bench` end to end, briefly: real processes over real Zenoh; no timing asserts (REFERENCE.md)."""
+import json
+
+from conftest import run_propvent
+
+
+def test_bench_writes_its_tables(small_model, tmp_path):
+    out = tmp_path / "bench"
+    r = run_propvent("bench", "--rates", "1000", "--thrusters", "1", "--receive", "block,spin", "--duration", "2",
+                     "--model", str(small_model), "--out", str(out), timeout=300)
+    res = json.loads((out / "bench.json").read_text())
+    assert [e["receive"] for e in res["echo"]] == ["block", "spin"]
+    assert [(x["receive"], x["thrusters"]) for x in res["runs"]] == [("block", 1), ("spin", 1)]
+    for run in res["runs"]:
+        assert run["lost"] == 0 and run["missing"] == 0 and run["samples_received"] == 2000
+        assert run["classifier_backend"] == "compiled"
+        assert run["latency_back_at_plant_us"]["n"] >= 150          # every 10th sample's state came back
+        assert set(run["stage_us_per_sample"]) == {"decode", "features", "classifier", "strategy", "publish", "logging"}
+    md = (out / "bench.md").read_text()
+    assert "monitor-added p50 vs echo" in md and "Thrusters at 1 kHz" in md and md in r.stdout

@@ -29,6 +29,7 @@ reports: install
 	$(BIN)/propvent control-eval
 	$(BIN)/propvent bench-plant
 	$(BIN)/propvent bench --duration 10
+	$(BIN)/propvent bench --rates 1000 --thrusters 1 --receive block --duration 600 --out reports/bench_soak
 	$(BIN)/propvent bench-publisher --duration 600 > reports/publisher_soak.json
 
 .PHONY: reports

@@ -1,14 +1,14 @@
 """`propvent monitor`: the live monitor beside the plant (or a drive), over Zenoh.
 
-Receives motor samples in its own loop, checks sequence numbers, runs the same FeaturePipeline as training, the classifier and the switching strategy per
-sample, publishes commands on .../cmd and its state on .../state, declares a liveliness token, and
+Receives motor samples in its own loop, checks sequence numbers, runs the same FeaturePipeline as
+training, the classifier and the switching strategy per sample, publishes commands on .../cmd and its state on .../state, declares a liveliness token, and
 logs everything to Rerun in batches. Malformed, duplicate, out-of-order and NaN samples are counted,
 logged and skipped: they never crash the monitor and never produce a command.
 
 Two ways to receive (configs/runtime.toml [monitor] receive, or --receive):
 - "block": Zenoh callbacks only queue the bytes and the loop waits on that queue; CPU in proportion
   to the load. On this VM a process that sleeps between 1 kHz samples wakes with cold caches and
-  every stage costs several times its warm cost (README, Benchmarks).
+  every stage costs several times its warm cost (README, "Latency benchmark").
 - "spin": the loop polls Zenoh's FIFO channels without sleeping: warm caches and the shortest
   latency, at the price of one busy core per monitor process (pin it: PROPVENT_CPU).
 """

@@ -11,6 +11,15 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = Path(os.environ.get("PROPVENT_CONFIGS", ROOT / "configs"))
 
 
+def shown(path) -> str:
+    """A path as reports print it: relative to the repository when inside it (no machine's home in reports)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def config_path(name: str) -> Path:
     """Path of a file in configs/, with a clear error if it is missing."""
     path = CONFIG_DIR / name

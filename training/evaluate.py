@@ -739,7 +739,8 @@ def write_markdown(R: dict, path: Path):
 # --------------------------------------------------------------------------------------------
 
 def _command(a) -> str:
-    parts = ["propvent", "evaluate", "--model", a.model, "--tuning", a.tuning, "--out", a.out, "--seas", a.seas,
+    parts = ["propvent", "evaluate", "--model", config.shown(a.model), "--tuning", config.shown(a.tuning),
+             "--out", config.shown(a.out), "--seas", a.seas,
              "--loco" if a.loco else "--no-loco"]
     if a.data_root:
         parts += ["--data-root", a.data_root]
@@ -852,10 +853,10 @@ def report_main(a) -> int:
          "paper_verification": ctx.cfg["splits"]["paper_verification"], "categories": ctx.info["categories"],
          "datasets": ctx.info["datasets"], "row_rate": ctx.cfg["rows"]["train_rate"],
          "rows": {"all": len(ctx.rows), "training": len(ctx.train), "verification": len(ctx.ver)},
-         "model": {"path": str(mpath), "hyperparameters": manifest.get("hyperparameters"),
+         "model": {"path": config.shown(mpath), "hyperparameters": manifest.get("hyperparameters"),
                    "hyperparameter_source": manifest.get("hyperparameter_source", "its manifest"),
                    "seed": manifest.get("seed"), "verification_conditions_excluded": excl},
-         "tuning_path": str(a.tuning), "warnings": warnings,
+         "tuning_path": config.shown(a.tuning), "warnings": warnings,
          "algorithms": {k: {kk: vv for kk, vv in v.items() if kk not in ("_pred", "verification")}
                         for k, v in refits.items()},
          "table3": {sea: {alg: {cat: r["verification"][sea].get(cat) for cat in ("1", "2", "3")}
@@ -907,7 +908,7 @@ def sea_state_main(a) -> int:
     rows = data.stream_rows(cols, settings, cfg["rows"]["train_rate"], warm, cond.no, a.sea, cat)
     pred = model.predict_state(booster, rows.X)
     s = _summary(rows.y, pred)
-    out = {"kind": "propvent-sea-state-evaluation", "model": str(mpath),
+    out = {"kind": "propvent-sea-state-evaluation", "model": config.shown(mpath),
            "condition": {"no": cond.no, "wind": cond.wind, "period": cond.period, "hs": cond.hs},
            "sea": a.sea, "seed": seed, "duration": a.duration, "warmup": warm, "row_rate": cfg["rows"]["train_rate"],
            "category": cat, "state_share": state_shares(rows.y), "n": s["n"], "accuracy": s["accuracy"],

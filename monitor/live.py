@@ -58,11 +58,13 @@ class Monitor:
         self.cmd_seq = 0
         self.last_seq = None
         self.counts = {"samples": 0, "messages": 0, "malformed": 0, "gaps": 0, "lost": 0, "duplicates": 0,
-                       "out_of_order": 0, "nan": 0, "commands": 0, "truth_messages": 0, "truth_malformed": 0}
+                       "out_of_order": 0, "nan": 0, "out_of_range": 0, "restarts": 0, "commands": 0, "truth_messages": 0, "truth_malformed": 0}
         self.stage_ns = dict.fromkeys(STAGES, 0)
         # evaluation history, bounded so a monitor can run for a voyage: the summary covers the last
         # `history` samples (configs/runtime.toml [monitor] history_samples)
-        self.history = int(config.load("runtime.toml")["monitor"]["history_samples"])
+        mcfg = config.load("runtime.toml")["monitor"]
+        self.history = int(mcfg["history_samples"])
+        self.reorder_window, self.max_seq_jump = int(mcfg["reorder_window"]), int(mcfg["max_seq_jump"])
         self.latency_us: deque = deque(maxlen=self.history)
         self.predicted: dict[int, int] = {}     # seq -> predicted state
         self.truth_state: dict[int, int] = {}   # seq -> true state (1..4), resolved late for 2/4
@@ -103,10 +105,15 @@ class Monitor:
             if seq == self.last_seq:
                 self._bad("duplicates", f"seq {seq} again", seq)
                 return
-            if seq < self.last_seq:
+            if seq < self.last_seq - self.reorder_window:
+                self._restart(seq)
+            elif seq < self.last_seq:
                 self._bad("out_of_order", f"seq {seq} after {self.last_seq}", seq)
                 return
-            if seq > self.last_seq + 1:
+            elif seq > self.last_seq + self.max_seq_jump:
+                self._bad("malformed", f"seq {seq} jumps more than {self.max_seq_jump} ahead of {self.last_seq}", seq)
+                return
+            elif seq > self.last_seq + 1:
                 self.counts["gaps"] += 1
                 self.counts["lost"] += seq - self.last_seq - 1
         self.last_seq = seq
@@ -151,6 +158,16 @@ class Monitor:
         for k, d in (("features", tb - ta), ("classifier", tc - tb), ("strategy", td - tc), ("publish", te - td),
                      ("logging", tf - te)):
             self.stage_ns[k] += d
+
+    def _restart(self, seq):
+        """The stream went back further than any reordering: the plant restarted. Its filters,
+        strategy and mode start afresh (a restarted plant is in normal mode)."""
+        log.warning("seq %d after %d: the plant restarted its stream; pipeline and strategy reset", seq, self.last_seq)
+        self.counts["restarts"] += 1
+        self.pipeline = FeaturePipeline(self.settings)
+        self.strategy = make_strategy(self.strategy_name, sample_rate=self.settings.sample_rate)
+        self.mode = "normal"
+        self.last_seq = None
 
     def _trim(self):
         """Forget evaluation history older than `history` samples (dicts keep insertion order)."""

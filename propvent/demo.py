@@ -30,7 +30,7 @@ def _summary_text(mon: dict, sim: dict, rrd) -> str:
     lines = [
         "propvent demo summary",
         f"  samples           {c['samples']} received, {c['lost']} lost ({c['gaps']} gaps), "
-        f"{c['malformed'] + c['nan']} malformed, {c['duplicates'] + c['out_of_order']} duplicate/out-of-order",
+        f"{c['malformed'] + c['nan'] + c['out_of_range']} malformed, {c['duplicates'] + c['out_of_order']} duplicate/out-of-order",
         f"  accuracy vs truth {acc:.3f} over {mon['samples_with_truth']} samples" if acc is not None else
         "  accuracy vs truth n/a (no truth received)",
         f"  switches          {mon['switches']} to adverse, {mon['ineffective_switches']} ineffective "

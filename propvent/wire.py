@@ -11,13 +11,16 @@ import time
 
 import msgpack
 
+from propvent import config
+
 VERSION = 1
 MODES = ("normal", "adverse")
 
 
 class WireError(ValueError):
-    """A message that is not a valid propvent v1 message; the text says why. kind: "malformed", or
-    "nan" when the structure is right but a number is NaN or infinite."""
+    """A message that is not a valid propvent v1 message; the text says why. kind: "malformed",
+    "nan" when the structure is right but a number is NaN or infinite, or "out_of_range" when a
+    current or speed lies outside the plausibility limits (configs/runtime.toml [wire])."""
 
     def __init__(self, text: str, kind: str = "malformed"):
         super().__init__(text)
@@ -88,6 +91,9 @@ def encode_samples(samples: list[dict]) -> bytes:
 
 
 _INF = float("inf")
+_LIMITS = config.load("runtime.toml")["wire"]
+MAX_I = float(_LIMITS["max_abs_current"])          # A
+MAX_RPM = float(_LIMITS["max_abs_speed_rpm"])      # rpm
 
 
 def _check_sample(s) -> dict:
@@ -100,8 +106,8 @@ def _check_sample(s) -> dict:
                 and g("mode") in MODES):
             t, w, a, b, c = g("t_sim"), g("speed_rpm"), i[0], i[1], i[2]
             if (type(t) is float and type(w) is float and type(a) is float and type(b) is float and type(c) is float
-                    and -_INF < t < _INF and -_INF < w < _INF and -_INF < a < _INF and -_INF < b < _INF
-                    and -_INF < c < _INF):
+                    and -_INF < t < _INF and -MAX_RPM <= w <= MAX_RPM and -MAX_I <= a <= MAX_I
+                    and -MAX_I <= b <= MAX_I and -MAX_I <= c <= MAX_I):
                 return s
     return _check_sample_fields(s)
 
@@ -117,6 +123,10 @@ def _check_sample_fields(s) -> dict:
         raise WireError(f"field 'i_abc' must be 3 numbers, got {i!r}")
     if not all(math.isfinite(x) for x in i):
         raise WireError(f"field 'i_abc' must be finite, got {i!r}", "nan")
+    if not all(-MAX_I <= x <= MAX_I for x in i):
+        raise WireError(f"field 'i_abc' beyond +-{MAX_I:g} A, got {i!r}", "out_of_range")
+    if not -MAX_RPM <= s["speed_rpm"] <= MAX_RPM:
+        raise WireError(f"field 'speed_rpm' beyond +-{MAX_RPM:g} rpm, got {s['speed_rpm']!r}", "out_of_range")
     if s.get("mode") not in MODES:
         raise WireError(f"field 'mode' must be one of {MODES}, got {s.get('mode')!r}")
     return s

@@ -36,9 +36,20 @@ def test_bad_input_is_counted_and_never_commands(small_model):
     mon.process(wire.pack({**good, "seq": 3}))                                    # out of order
     c = mon.counts
     mon.process(wire.pack({**good, "seq": 6, "i_abc": [1, 2, -3], "speed_rpm": 55}))  # integers are numbers too
-    assert (c["malformed"], c["nan"], c["duplicates"], c["out_of_order"], c["samples"]) == (6, 2, 1, 1, 3)
+    mon.process(wire.pack({**good, "seq": 7, "i_abc": [1e200, 0.0, 0.0]}))       # finite, but its square is not
+    mon.process(wire.pack({**good, "seq": 7, "speed_rpm": 1.7e308}))              # absurd speed
+    mon.process(wire.pack({**good, "seq": 2 ** 63}))                              # a jump no plant makes
+    assert (c["malformed"], c["nan"], c["out_of_range"], c["duplicates"], c["out_of_order"], c["samples"]) == \
+        (7, 2, 2, 1, 1, 3)
     assert c["lost"] == 4 and c["gaps"] == 1
     assert sent == [] and c["commands"] == 0
+    # the filters were not poisoned: the next good sample gives finite features
+    mon.process(wire.pack({**good, "seq": 7}))
+    assert all(np.isfinite(mon.pipeline.update([1.0, 2.0, -3.0], 55.0, "normal")))
+    # a plant that restarts its sequence is followed, not ignored
+    mon.process(wire.pack({**good, "seq": 3000}))
+    mon.process(wire.pack({**good, "seq": 0}))
+    assert c["restarts"] == 1 and c["samples"] == 6 and mon.last_seq == 0 and sent == []
 
 
 def test_model_with_other_pipeline_settings_is_refused(small_model, tmp_path):

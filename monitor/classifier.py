@@ -151,7 +151,9 @@ def _probe_rows(thresholds: list[list[float]], n_features: int, n: int = _N_PROB
 
 
 def compiled_library(booster: xgb.Booster) -> Path:
-    """The model's trees as a C shared library (tl2cgen), built once and cached by model content."""
+    """The model's trees as a C shared library (tl2cgen), built once and cached by model content.
+    The cache (``$PROPVENT_CACHE``, default ``~/.cache/propvent``) holds code this process runs: keep
+    it private to the user."""
     import tl2cgen
     import treelite
 
@@ -181,7 +183,12 @@ class _CompiledRunner:
 
     def __init__(self, booster: xgb.Booster, n_features: int, n_classes: int):
         self.path = compiled_library(booster)
-        lib = ctypes.CDLL(str(self.path))
+        try:
+            lib = ctypes.CDLL(str(self.path))
+        except OSError:                      # a damaged cache entry: build it again, once
+            self.path.unlink(missing_ok=True)
+            self.path = compiled_library(booster)
+            lib = ctypes.CDLL(str(self.path))
         if lib.get_num_feature() != n_features:
             raise ConversionError(f"{self.path}: compiled for {lib.get_num_feature()} features, model has {n_features}")
         self._lib = lib                          # keeps the library loaded
@@ -258,8 +265,9 @@ class _OnnxRunner:
 
 
 class Classifier:
-    """Loads models/<name>.ubj; predict_proba(x) for one row (shape (4,)) or a batch (k,4) -> (4,) / (k,4)
-    probabilities; predict_proba_one(x) -> list of 4 floats is the monitor's per-sample path.
+    """Loads models/<name>.ubj; predict_proba(x) for one row (n_features,) or a batch (k, n_features) ->
+    (n_classes,) / (k, n_classes) probabilities; predict_proba_one(x) -> list of n_classes floats is
+    the monitor's per-sample path.
 
     booster_or_path: an ``xgboost.Booster``, a path to a saved model, or a bare name resolved as
     ``MODELS_DIR/<name>.ubj`` (``MODELS_DIR`` = ``$PROPVENT_MODELS`` or ``<repo>/models``).
@@ -297,6 +305,7 @@ class Classifier:
                         raise
                     raise ConversionError(f"{name} backend for {self.source} failed: {e!r}") from e
                 reasons.append(f"{name}: {type(e).__name__}: {e}")
+                self.max_verify_error = None
         if reasons:
             self.fallback_reason = "; ".join(reasons)
             log.warning("classifier for %s: %s unavailable, using the %s backend", self.source,

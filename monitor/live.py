@@ -10,7 +10,8 @@ Two ways to receive (configs/runtime.toml [monitor] receive, or --receive):
   to the load. On this VM a process that sleeps between 1 kHz samples wakes with cold caches and
   every stage costs several times its warm cost (README, "Latency benchmark").
 - "spin": the loop polls Zenoh's FIFO channels without sleeping: warm caches and the shortest
-  latency, at the price of one busy core per monitor process (pin it: PROPVENT_CPU).
+  latency, at the price of one busy core per monitor process. The bench pins the whole process
+  (main loop and Zenoh's threads) to one core with PROPVENT_CPU, and so measures that layout.
 """
 from __future__ import annotations
 
@@ -318,11 +319,18 @@ def run(a) -> dict:
     keys = [{t: wire.key(a.prefix, a.vessel, n, t) for t in ("motor", "truth", "cmd", "state", "alive")} for n in names]
     stop = {"flag": False, "plant_gone": 0}
     decimate = config.load("strategy.toml")["switching"]["decimate_state"]
-    # the model is loaded and checked before any network I/O, so a wrong model fails fast and clearly
-    mons = [Monitor(a.model, a.strategy, None, decimate_state=decimate) for _ in keys]
+    # the model is checked before any network I/O, so a wrong model fails fast and clearly; the session
+    # opens before the classifier is built, so clients can connect while a new model compiles (~10-30 s once)
+    from training.model import load_model
+    load_model(a.model, PipelineSettings.from_config())
+    session = net.open_session(a.zenoh_config, a.listen, a.connect)
+    try:
+        mons = [Monitor(a.model, a.strategy, None, decimate_state=decimate) for _ in keys]
+    except BaseException:
+        session.close()
+        raise
     rec = _recorder(a)
     mons[0].recorder = rec
-    session = net.open_session(a.zenoh_config, a.listen, a.connect)
     for k, key in enumerate(keys):
         mons[k].publish_cmd = session.declare_publisher(key["cmd"]).put
         mons[k].publish_state = session.declare_publisher(key["state"]).put

@@ -1,6 +1,6 @@
 """`propvent bench`: end-to-end latency and cost of the live monitor, beside a bare Zenoh echo.
 
-For every rate and thruster count: the simulator (pinned to core 0) and the monitor (core 1) run as
+For every rate, receive mode (`block`, `spin`) and thruster count: the simulator (pinned to core 0) and the monitor (core 1) run as
 separate processes over Zenoh on loopback. Measured, all from each sample's *scheduled* time
 (CLOCK_MONOTONIC, one machine, so no coordinated omission):
 - latency to the monitor's output (the monitor's own clock when its output for the sample is out);
@@ -44,16 +44,28 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None):
                 "--idle-timeout", "10"]
     if recording:
         mon_args += ["--rerun", recording]
-    mon = subprocess.Popen(propvent_cmd(*mon_args), env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    probe = subprocess.Popen([sys.executable, "-m", "propvent.bench", "probe", ep, str(rate)], env=_env(0),
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sim = subprocess.Popen(propvent_cmd("sim", "--condition", "3", "--rate", str(rate), "--batch", str(batch), "--duration",
-                                        str(duration), "--thrusters", str(thrusters), "--connect", ep, "--wait-monitor", "60"),
-                           env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    s_out, s_err = sim.communicate(timeout=duration + 180)
-    m_out, m_err = mon.communicate(timeout=120)
-    probe.terminate()
-    p_out, p_err = probe.communicate(timeout=30)
+    procs = []
+    try:
+        mon = subprocess.Popen(propvent_cmd(*mon_args), env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(mon)
+        probe = subprocess.Popen([sys.executable, "-m", "propvent.bench", "probe", ep, str(rate), str(duration + 300)],
+                                 env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(probe)
+        sim = subprocess.Popen(propvent_cmd("sim", "--condition", "3", "--rate", str(rate), "--batch", str(batch), "--duration",
+                                            str(duration), "--thrusters", str(thrusters), "--connect", ep, "--wait-monitor", "60"),
+                               env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(sim)
+        s_out, s_err = sim.communicate(timeout=duration + 180)
+        m_out, m_err = mon.communicate(timeout=120)
+        probe.send_signal(signal.SIGTERM)
+        p_out, p_err = probe.communicate(timeout=30)
+    except subprocess.TimeoutExpired as e:
+        raise RuntimeError(f"bench run rate {rate} x{thrusters} ({receive}) timed out: {e}") from None
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
     s, m, pr = last_json(s_out, "sim"), last_json(m_out, "monitor"), last_json(p_out, "probe")
     if not s or not m or not pr:
         raise RuntimeError(f"bench run rate {rate} x{thrusters} failed:\nsim: {s_err[-2000:]}\nmonitor: {m_err[-2000:]}"
@@ -81,18 +93,20 @@ def _percentiles(v):
     return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
-def _probe(ep, rate):
+def _probe(ep, rate, timeout):
     """Beside the plant (core 0): time the arrival of the monitor's state and commands for every thruster.
-    Zenoh callbacks only stamp the arrival; this process's main thread sleeps, so they run at once."""
+    Zenoh callbacks only stamp the arrival; this process's main thread sleeps, so they run at once.
+    Stops on SIGTERM (the bench, once the plant is done) or after `timeout` s."""
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     rt = config.load("runtime.toml")["topics"]
     arrivals = []
     session = net.open_session(connect=ep)
     subs = [session.declare_subscriber(wire.key(rt["prefix"], rt["vessel"], "*", topic),
                                        lambda smp, kind=kind: arrivals.append((kind, time.monotonic_ns(), smp.payload.to_bytes())))
             for kind, topic in ((0, "state"), (1, "cmd"))]
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    while not stop:
+    deadline = time.monotonic() + timeout
+    while not stop and time.monotonic() < deadline:
         time.sleep(0.05)
     for sub in subs:
         sub.undeclare()
@@ -100,16 +114,20 @@ def _probe(ep, rate):
     period = 1e9 / rate
     state_us, cmd_us, t0 = [], [], None
     for kind, now, b in arrivals:
-        try:
-            if kind == 0:
+        if kind == 0:
+            try:
                 for st in wire.decode_monitor_state(b):
                     state_us.append((now - st["t_ns"]) / 1e3)
                     t0 = st["t_ns"] - st["seq"] * period if t0 is None else t0   # the plant's schedule origin
-            elif t0 is not None:
+            except (wire.WireError, KeyError):
+                pass
+    for kind, now, b in arrivals:
+        if kind == 1 and t0 is not None:
+            try:
                 cmd = wire.decode_command(b, now=now, max_age_s=1e9)
-                cmd_us.append((now - t0 - cmd["sample_seq"] * period) / 1e3)
-        except (wire.WireError, KeyError):
-            pass
+            except wire.WireError:
+                continue
+            cmd_us.append((now - t0 - cmd["sample_seq"] * period) / 1e3)
     print(json.dumps({"probe": {"state_back_us": _percentiles(state_us), "command_back_us": _percentiles(cmd_us)}}), flush=True)
 
 
@@ -232,18 +250,24 @@ def markdown(res) -> str:
     return "\n".join(lines)
 
 
+def _monitor_load(r) -> float:
+    """% of a core the monitor needs: its CPU % when it blocks; when it spins (CPU ~100 % by design),
+    the time in its pipeline stages (this leaves out Zenoh's receive threads, so it is a lower bound)."""
+    return (r["monitor_compute_percent"] if r["receive"] == "spin" else r["cpu_percent"]["monitor"]) or 0.0
+
+
 def sustained(runs) -> str:
     at1k = [r for r in runs if r["rate_hz"] == 1000]
     if not at1k:
         return "not measured (no 1 kHz run)"
-    ok = [r for r in at1k if r["lost"] == 0 and r["missing"] == 0 and (r["monitor_compute_percent"] or 0) < 90
+    ok = [r for r in at1k if r["lost"] == 0 and r["missing"] == 0 and _monitor_load(r) < 90
           and r["latency_to_monitor_output_us"]["p99"] < 1e4]
     best = max((r["thrusters"] for r in ok), default=0)
-    per = max(r["monitor_compute_percent"] / r["thrusters"] for r in at1k)
+    per = max(_monitor_load(r) / r["thrusters"] for r in at1k)
     sim_per = max((r["cpu_percent"]["sim"] or 0) / r["thrusters"] for r in at1k)
     est = int(90 // max(per, 1e-9))
     return (f"{best} measured without loss and with p99 under 10 ms (largest tested count); ~{est} estimated for "
-            f"the monitor alone on its core from its compute per thruster ({per:.1f} % of a core, worst mode); the "
+            f"the monitor alone on its core from its load per thruster ({per:.1f} % of a core, worst mode); the "
             f"simulator that stands in for the drives costs {sim_per:.1f} % of a core per thruster and is the "
             f"harness's limit")
 
@@ -252,6 +276,9 @@ def main(a) -> int:
     rates = [float(r) for r in a.rates.split(",")]
     counts = [int(k) for k in a.thrusters.split(",")]
     modes = a.receive.split(",")
+    from monitor.live import INBOXES
+    if any(m not in INBOXES for m in modes):
+        raise SystemExit(f"propvent bench: --receive takes {', '.join(INBOXES)} (comma-separated), not {a.receive!r}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"command": "propvent " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("propvent") else "propvent bench",
@@ -293,6 +320,6 @@ if __name__ == "__main__":  # helper processes of the echo baseline
     if role == "source":
         _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
     elif role == "probe":
-        _probe(sys.argv[2], float(sys.argv[3]))
+        _probe(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]))
     else:
         _echo(sys.argv[2], float(sys.argv[3]), sys.argv[4])

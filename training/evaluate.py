@@ -743,7 +743,7 @@ def _command(a) -> str:
              "--out", config.shown(a.out), "--seas", a.seas,
              "--loco" if a.loco else "--no-loco"]
     if a.data_root:
-        parts += ["--data-root", a.data_root]
+        parts += ["--data-root", config.shown(a.data_root)]
     if a.loco_conditions:
         parts += ["--loco-conditions", a.loco_conditions]
     if a.bootstrap != 1000:

@@ -6,8 +6,9 @@ training conditions. Verification conditions are never seen by any optimiser. Ea
 configuration is then refitted on all training rows and scored once on the verification
 conditions, for the comparison table only (reports/tuning.json); nothing is selected on it.
 
-train: fits one model and writes models/<name>.ubj + <name>.json. `--from-tuning` takes the
-configuration with the lowest *validation* fitness over all tuning runs.
+train: fits one model and writes models/<name>.ubj + <name>.json. `--from-tuning` picks a tuning
+run by *validation* fitness only, with the rule in configs/training.toml [default_model] selection
+(the cheapest run within one standard error of the lowest, or the lowest).
 """
 from __future__ import annotations
 
@@ -163,6 +164,9 @@ def best_from_tuning(path, selection: str | None = None) -> dict:
     if selection != "one_se_cheapest":
         raise ValueError(f"configs/training.toml [default_model] selection must be 'best' or 'one_se_cheapest', "
                          f"not {selection!r}")
+    if res.get("fitness", "error") != "error":
+        raise ValueError(f"{p}: one_se_cheapest uses the binomial standard error of a classification error, but "
+                         f"this tuning used fitness {res['fitness']!r}; set selection = \"best\" in configs/training.toml")
     n = res.get("validation_rows")
     if not n:
         raise ValueError(f"{p} does not record validation_rows (made by an older `propvent tune`): re-run "

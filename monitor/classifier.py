@@ -203,9 +203,11 @@ class _CompiledRunner:
 
     def one_list(self, x) -> list[float]:
         self._x[:] = x                       # float32 cast
-        for j, v in enumerate(x):
-            if v != v:                       # NaN -> missing (follows the learned default direction)
-                self._missing[j] = -1
+        total = sum(x)
+        if total != total:                   # some NaN (a NaN makes the sum NaN): mark it missing, so
+            for j, v in enumerate(x):        # it follows the learned default direction
+                if v != v:
+                    self._missing[j] = -1
         self._p[:] = self._zero
         self._predict(self._xa, 0, self._pa)  # 0: apply the softmax
         return self._p[:]

@@ -165,7 +165,7 @@ def compiled_library(booster: xgb.Booster) -> Path:
         raise ConversionError(f"no C compiler ({C_COMPILER}) on PATH to compile the trees; install gcc "
                               f"(Debian: apt install gcc) or use backend='onnx'")
     path.parent.mkdir(parents=True, exist_ok=True)
-    log.info("compiling the classifier's %d trees to C (first use of this model; cached in %s)",
+    log.info("compiling the classifier's %d boosting rounds to C (first use of this model; cached in %s)",
              booster.num_boosted_rounds(), path)
     model = treelite.frontend.from_xgboost_ubjson(raw)
     tmp = path.with_suffix(f".{os.getpid()}.tmp.so")

@@ -1,6 +1,7 @@
 """Per-call cost of one-row classification: XGBoost inplace_predict vs the compiled and ONNX paths.
 
     python -m monitor.bench_classifier [--calls 5000] [--depth 4] [--rounds 50 200] [--cpu 1] [--gap-ms 1]
+    python -m monitor.bench_classifier --monitor-path [--model default] [--cpu 1] [--gap-ms 1]
 
 Trains synthetic multi:softprob models (4 features, 4 classes, nthread=1) and times single-row
 calls with time.perf_counter_ns, GC disabled during each loop. Rows cycle through 1000 different
@@ -14,6 +15,10 @@ Rows:
   ort session.run       onnxruntime InferenceSession.run with a feed dict (for reference)
   Classifier[onnx]      pre-bound io_binding (the backend without a C compiler)
   compiled one          Classifier[compiled].predict_proba_one(list): what the monitor pays
+
+--monitor-path instead feeds 5000 encoded samples through `monitor.live.Monitor.process` (decode,
+pipeline, classifier, strategy, decimated state publishing into a no-op) with the given model, once
+per exact backend, and prints the per-stage cost per sample: the call in its real surroundings.
 """
 from __future__ import annotations
 
@@ -102,6 +107,28 @@ def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple
     return out
 
 
+def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: int = 1000) -> dict:
+    """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying."""
+    from monitor.live import Monitor
+    from propvent import wire
+
+    mon = Monitor(model, "predict", publish_state=lambda b: None, publish_cmd=lambda b: None)
+    mon.classifier = Classifier(mon.classifier._booster, backend=backend)
+    rng = np.random.default_rng(0)
+    payloads = [wire.pack(wire.sample(i, 0, i / 1000.0, rng.normal(0.0, 500.0, 3), 120.0 + rng.normal(), "normal"))
+                for i in range(n + warmup)]
+    for b in payloads[:warmup]:
+        mon.process(b)
+    mon.stage_ns = dict.fromkeys(mon.stage_ns, 0)
+    for b in payloads[warmup:]:
+        mon.process(b)
+        if gap_s:
+            time.sleep(gap_s)
+    out = {k: v / n / 1e3 for k, v in mon.stage_ns.items()}
+    out["total"] = sum(out.values())
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5000, help="timed calls per ONNX row")
@@ -109,9 +136,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--rounds", type=int, nargs="+", default=[50, 200])
     ap.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU")
     ap.add_argument("--gap-ms", type=float, default=0.0, help="sleep between calls (1 = a 1 kHz monitor)")
+    ap.add_argument("--monitor-path", action="store_true", help="time Monitor.process per stage with --model instead")
+    ap.add_argument("--model", default="default", help="with --monitor-path: models/<name>.ubj or a path")
     args = ap.parse_args(argv)
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})   # before xgboost/onnxruntime start threads
+
+    if args.monitor_path:
+        print(f"Monitor.process per sample, model {args.model}, us per stage, {args.gap_ms:g} ms between samples")
+        for backend in ("compiled", "onnx"):
+            r = monitor_path(args.model, backend, args.gap_ms / 1e3)
+            print(f"  {backend:<9} " + "  ".join(f"{k} {v:.1f}" for k, v in r.items()))
+        return
 
     print(f"single-row predict_proba, {N_FEATURES} features, {N_CLASSES} classes, "
           f"max_depth {args.depth}, per-call microseconds, {args.gap_ms:g} ms between calls")

@@ -8,11 +8,14 @@ tree (~150 us at 50 rounds x 4 classes, 350-550 us at 200 x 4 here). Two exact f
 
 - "compiled": the trees turned into C by tl2cgen (Treelite), compiled with the system C compiler
   once per model and cached (``$PROPVENT_CACHE`` or ``~/.cache/propvent``), called through ctypes
-  with pre-bound buffers and no numpy on the way: ~6 us per call warm, ~25 us after a 1 ms sleep.
+  with pre-bound buffers and no numpy on the way.
 - "onnx": the trees converted to ONNX (onnxmltools), run by onnxruntime on one thread through a
-  pre-bound I/O binding: ~15-20 us warm, ~75 us after a 1 ms sleep (its call path is long, and a
-  process that sleeps between 1 kHz samples wakes with cold caches on this VM).
+  pre-bound I/O binding.
 
+Measured for the shipped model's shape (67 rounds x 4 classes, depth 4) on this 2-vCPU VM: the bare
+calls cost 3.6 us (compiled) and 10.8 us (onnx) back to back, both ~27 us with 1 ms sleeps between
+calls; inside the monitor's per-sample path with 1 ms sleeps the classifier stage costs 22 us
+compiled and 53 us through onnx (``python -m monitor.bench_classifier [--monitor-path] --gap-ms 1``).
 "auto" takes compiled, else onnx, else XGBoost (``python -m monitor.bench_classifier``). tl2cgen 1.0
 bundles Treelite 4.1 and prints a "newer Treelite version" notice when it compiles a model read by
 Treelite 4.8 (needed for XGBoost 3's per-class base_score); the load-time check below covers it.

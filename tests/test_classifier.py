@@ -222,3 +222,12 @@ def test_rejects_non_softprob_model():
                   xgb.DMatrix(X, y), 5)
     with pytest.raises(ValueError, match="multi:softprob"):
         Classifier(b)
+
+
+def test_bench_monitor_path_runs(small_model):
+    """The per-stage timing tool runs the monitor's real path with both exact backends (no timing asserts)."""
+    from monitor.bench_classifier import monitor_path
+    for backend in ("compiled", "onnx"):
+        r = monitor_path(str(small_model), backend, 0.0, n=200, warmup=50)
+        assert set(r) == {"decode", "features", "classifier", "strategy", "publish", "logging", "total"}
+        assert r["total"] > 0

@@ -122,6 +122,13 @@ def verification_conditions(categories: dict, cfg: dict | None = None) -> list[i
     return sorted(chosen)
 
 
+def held_out_conditions(info: dict, cfg: dict | None = None) -> list[int]:
+    """`verification_conditions` for the rows `load_rows` returned: categories of the regular sea
+    when it was loaded, else of the one sea there is (the same rule for tune, train and evaluate)."""
+    cats = info["categories"].get("regular") or next(iter(info["categories"].values()))
+    return verification_conditions(cats, cfg)
+
+
 def random_split(n: int, test_fraction: float, seed: int):
     """The paper's random split of samples (it leaks neighbouring samples of one series into both sides)."""
     rng = np.random.default_rng(seed)

@@ -147,8 +147,7 @@ class Context:
         self.cfg = cfg or data.training_config()
         self.seas = tuple(seas)
         self.rows, self.info = data.load_rows(self.seas, cfg=self.cfg, data_root=data_root)
-        reg = self.info["categories"].get("regular") or next(iter(self.info["categories"].values()))
-        self.verif = data.verification_conditions(reg, self.cfg)   # the rule of training.tune.prepare
+        self.verif = data.held_out_conditions(self.info, self.cfg)
         is_v = np.isin(self.rows.cond, self.verif)
         self.train = self.rows.take(~is_v)
         self.ver = self.rows.take(is_v)

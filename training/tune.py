@@ -35,8 +35,7 @@ def prepare(seas, split: str, cfg=None):
     """Rows, the verification conditions, and the training/validation masks of the tuning split."""
     cfg = cfg or data.training_config()
     rows, info = data.load_rows(seas, cfg=cfg)
-    reg_cats = info["categories"].get("regular") or next(iter(info["categories"].values()))
-    verif = data.verification_conditions(reg_cats, cfg)
+    verif = data.held_out_conditions(info, cfg)
     train_rows = rows.take(~np.isin(rows.cond, verif))
     if split == "random":
         tr, va = data.random_split(len(train_rows), cfg["splits"]["random_test_fraction"], cfg["splits"]["split_seed"])

@@ -13,7 +13,6 @@ from plant_sim import physics as ph
 from plant_sim.plant import KN
 
 
-
 class LoadTorqueObserver:
     """Is dw^/dt = Q_m - Q_p^ - k_w w + l1 (w - w^);  dQ_p^/dt = -l2 (w - w^), treating the load Q_p as
     slowly varying. The error dynamics Is s^2 + l1 s + l2 are stable for l1, l2 > 0;

@@ -25,16 +25,17 @@ def soak_main(a):
     """`propvent bench-publisher`: the real-time publisher as its own process for --duration s at
     --rate, received by a plain Zenoh subscriber here: sequence gaps, rate held, lateness."""
     import subprocess
-    import sys
 
     from propvent import net, wire
+    from propvent.demo import last_json, propvent_cmd
     ep = f"tcp/127.0.0.1:{net.free_port()}"
-    sim = subprocess.Popen([sys.executable, "-m", "propvent.cli", "sim", "--condition", a.condition, "--rate", str(a.rate),
-                            "--duration", str(a.duration), "--listen", ep], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                           text=True)
+    sim = subprocess.Popen(propvent_cmd("sim", "--condition", a.condition, "--rate", str(a.rate), "--duration",
+                                        str(a.duration), "--listen", ep),
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     session = net.open_session(connect=ep)
-    sub = session.declare_subscriber(wire.key("propvent", "fantasy", "pod1", "motor"))
-    truth = session.declare_subscriber(wire.key("propvent", "fantasy", "pod1", "truth"))
+    top = config.load("runtime.toml")["topics"]   # the topics the sim publishes on by default
+    sub = session.declare_subscriber(wire.key(top["prefix"], top["vessel"], top["thruster"], "motor"))
+    truth = session.declare_subscriber(wire.key(top["prefix"], top["vessel"], top["thruster"], "truth"))
     first = last = None
     gaps = lost = n = 0
     t_first = t_last = None
@@ -62,7 +63,9 @@ def soak_main(a):
     sub.undeclare()
     truth.undeclare()
     session.close()
-    stats = json.loads(out.strip().splitlines()[-1])["sim"]
+    stats = last_json(out, "sim")
+    if not stats:
+        raise RuntimeError(f"the publisher did not report: {err[-2000:]}")
     res = {"rate_hz": a.rate, "duration_s": a.duration, "published": stats["samples"], "received": n,
            "first_seq": first, "last_seq": last, "gaps": gaps, "lost": lost,
            "received_rate_hz": round((n - 1) / (t_last - t_first), 2) if n > 1 else None,

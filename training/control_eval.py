@@ -253,7 +253,7 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, model_path,
     from monitor.pipeline import FeaturePipeline, PipelineSettings
     from monitor.strategy import make_strategy
     from plant_sim.plant import Plant
-    from plant_sim.truth import label_states
+    from plant_sim.truth import category, label_states
     from propvent import config
 
     if strategy_name not in STRATEGIES:
@@ -351,7 +351,7 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, model_path,
         r = {"condition": cond.no, "wind": cond.wind, "period": cond.period, "hs": cond.hs, "sea": sea, "seed": seed,
              "strategy": strategy_name, "duration_s": duration, "warmup_s": warmup, "block": block,
              "ref_rpm": float(ref_rpm[c]), "wall_s": wall / n, "cpu_s": cpu / n,
-             "category": int({2: 1, 1: 2, 0: 3}[int(buf["level"][c, w0:].max())])}
+             "category": category(buf["level"][c, w0:])}
         r.update(condition_metrics(buf["mode"][c], buf["lam"][c], buf["level"][c], buf["P_m"][c],
                                    buf["shaft_rpm"][c], buf["T_p"][c], rate=rate, P_rated=P_rated,
                                    ref_rpm=float(ref_rpm[c]), start=w0, u=buf["u"][c]))

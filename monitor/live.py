@@ -44,11 +44,13 @@ class Monitor:
     `on_truth(payload)` for truth; `run()` adds the Zenoh loop."""
 
     def __init__(self, model_path, strategy="predict", recorder=None, settings: PipelineSettings | None = None,
-                 publish_cmd=None, publish_state=None, decimate_state=10):
+                 publish_cmd=None, publish_state=None, decimate_state=10, classifier: Classifier | None = None):
+        """classifier: one already built from the same model (the monitors of one process share it:
+        it is stateless between calls), else built here."""
         from training.model import load_model
         self.settings = settings or PipelineSettings.from_config()
         booster, self.manifest, self.model_path = load_model(model_path, self.settings)  # refuses other settings
-        self.classifier = Classifier(booster)
+        self.classifier = classifier or Classifier(booster)
         self.pipeline = FeaturePipeline(self.settings)
         self.strategy_name = strategy
         self.strategy = make_strategy(strategy, sample_rate=self.settings.sample_rate)
@@ -325,7 +327,9 @@ def run(a) -> dict:
     load_model(a.model, PipelineSettings.from_config())
     session = net.open_session(a.zenoh_config, a.listen, a.connect)
     try:
-        mons = [Monitor(a.model, a.strategy, None, decimate_state=decimate) for _ in keys]
+        mons = [Monitor(a.model, a.strategy, None, decimate_state=decimate)]   # builds the classifier once
+        mons += [Monitor(a.model, a.strategy, None, decimate_state=decimate, classifier=mons[0].classifier)
+                 for _ in keys[1:]]
     except BaseException:
         session.close()
         raise

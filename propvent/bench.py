@@ -157,6 +157,16 @@ def _source(ep, rate, duration):
     period = 1e9 / rate
     t0 = time.monotonic_ns() + 200_000_000
     rtt, seen = [], set()
+
+    def drain():
+        """Take every pong that has arrived; True if there was one."""
+        got = False
+        while (s := sub.try_recv()) is not None:
+            m = wire._unpack(s.payload.to_bytes())
+            rtt.append((time.monotonic_ns() - m["t_ns"]) / 1e3)
+            seen.add(m["seq"])
+            got = True
+        return got
     cpu0 = time.process_time()
     for i in range(n):
         due = t0 + int(i * period)
@@ -164,19 +174,11 @@ def _source(ep, rate, duration):
         if wait > 0:
             time.sleep(wait)
         pub.put(wire.pack({"v": 1, "seq": i, "t_ns": due}))
-        while (s := sub.try_recv()) is not None:
-            m = wire._unpack(s.payload.to_bytes())
-            rtt.append((time.monotonic_ns() - m["t_ns"]) / 1e3)
-            seen.add(m["seq"])
+        drain()
     end = time.monotonic() + 1.0
     while time.monotonic() < end:
-        s = sub.try_recv()
-        if s is None:
+        if not drain():
             time.sleep(0.001)
-            continue
-        m = wire._unpack(s.payload.to_bytes())
-        rtt.append((time.monotonic_ns() - m["t_ns"]) / 1e3)
-        seen.add(m["seq"])
     cpu = 100.0 * (time.process_time() - cpu0) / max(1e-9, (time.monotonic_ns() - t0) / 1e9)
     pub.put(b"stop")
     time.sleep(0.2)

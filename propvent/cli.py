@@ -96,15 +96,15 @@ def build_parser(argv=None):
     _sea(p)
     p.set_defaults(func=cmd_bench_plant)
 
-    # subcommands defined next to their code; a module is imported only when one of its commands runs
-    wanted = {EXTRA[c][0] for c in (argv or []) if c in EXTRA}
-    done = set()
     p = sub.add_parser("bench-publisher", help="real-time publisher vs a plain subscriber: gaps, rate, lateness")
     p.add_argument("--condition", default="3")
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--duration", type=float, default=600.0)
     p.set_defaults(func=cmd_bench_publisher)
 
+    # subcommands defined next to their code; a module is imported only when one of its commands runs
+    wanted = {EXTRA[c][0] for c in (argv or []) if c in EXTRA}
+    done = set()
     for name, (module, help_) in EXTRA.items():
         if module in wanted:
             if module not in done:

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.constants import FULL, MODES, state_known_at_once
+from core.constants import FULL, MODES, STATE_SHORT, state_known_at_once
 from core.series import Histogram
 from monitor.classifier import Classifier
 from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
@@ -54,7 +54,9 @@ from core import config, net, wire
 log = logging.getLogger("propvent.monitor")
 STAGES = ("decode", "features", "classifier", "strategy", "publish", "logging")
 LOG_BATCH = 100  # samples per Recorder.log_rows call
-LOG_COLUMNS = ("seq", "sim_time", "signals/i_a", "signals/i_b", "signals/i_c", "signals/speed_rpm", "features/omega",
+# one buffer row per logged sample: seq, sim_time, the monitor's CLOCK_MONOTONIC when it processed the sample
+# (ns as float64: exact below 2^53 ns, 104 days of uptime; turned into the wall_time timeline at flush), then the series
+LOG_COLUMNS = ("seq", "sim_time", "mono_ns", "signals/i_a", "signals/i_b", "signals/i_c", "signals/speed_rpm", "features/omega",
                "features/domega", "features/i_rms_raw", "features/i_rms", "features/di_rms", "state/p/1", "state/p/2",
                "state/p/3", "state/p/4", "state/predicted", "commands/mode", "latency/end_to_end_us")
 BAD = ("malformed", "nan", "out_of_range", "replayed", "far_jump", "foreign_stream", "missing_input", "truth_bad",
@@ -68,19 +70,22 @@ class Monitor:
 
     def __init__(self, model_path, strategy="predict", recorder=None, settings: PipelineSettings | None = None,
                  publish_cmd=None, publish_state=None, decimate_state=10, classifier: Classifier | None = None,
-                 sid: int | None = None, name: str = "", trigger=None):
+                 sid: int | None = None, name: str = "", trigger=None, entity: str | None = None,
+                 log_every: int | None = None):
         """classifier: one already built from the same model (the monitors of one process share it:
         it is stateless between calls), else built here. sid: the monitor incarnation's id (one per
         process, in every command, state and heartbeat). settings: the pipeline's (default: the
         configured settings of the model's own feature set; a model trained with others is refused).
-        trigger: (Classifier, threshold) of the horizon strategy (monitor.model_file.load_trigger)."""
+        trigger: (Classifier, threshold) of the horizon strategy (monitor.model_file.load_trigger).
+        entity: this thruster's root in the recording ("fantasy/pod1"; default: name). log_every: record every
+        k-th sample of the dense series (default configs/runtime.toml [monitor] recording_decimate)."""
         booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
         self.settings = settings or settings_for(self.manifest)
         self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
         self.classifier = classifier or Classifier(booster)
         self.trigger = trigger
         self.strategy_name = strategy
-        self.recorder = recorder
+        self.recorder = None
         self.publish_cmd, self.publish_state = publish_cmd, publish_state
         self.decimate = max(1, int(decimate_state))
         self.sid = sid or wire.new_id()
@@ -91,6 +96,7 @@ class Monitor:
         self.silence_ns = int(float(mcfg["stream_silence"]) * 1e9)
         self.resend_ns = int(float(mcfg["resend_after"]) * 1e9)
         self.bad_log_limit = int(mcfg["bad_log_limit"])
+        self.log_every = max(1, int(log_every if log_every is not None else mcfg.get("recording_decimate", 1)))
         self.counts = {"samples": 0, "messages": 0, "lost": 0, "gaps": 0, **dict.fromkeys(BAD, 0), "streams": 0,
                        "stream_ends": 0, "commands": 0, "resends": 0, "truth_messages": 0, "truth_early": 0}
         self.stage_ns = dict.fromkeys(STAGES, 0)
@@ -114,7 +120,12 @@ class Monitor:
         self.truth_newest = -1
         self._buf = np.empty((LOG_BATCH, len(LOG_COLUMNS)))  # one row per sample, flushed to Rerun in batches
         self._nbuf = 0
-        self._tbuf = {"seq": [], "t": [], "state": [], "level": [], "beta_T": []}
+        self._tbuf = {"seq": [], "t": [], "wall": [], "state": [], "level": [], "beta_T": []}   # truth rows (arrays)
+        self._rbuf = {"seq": [], "t": [], "wall": [], "state": []}     # resolved true states (arrays)
+        self._lanes: list = []              # predicted state changes (seq, t_sim, mono_ns, state)
+        self._switch_at: dict = {}          # adverse switch seq -> (t_sim, wall_ns, switch number), until judged
+        self._last_proc = (0, time.monotonic_ns())   # (seq, mono_ns) of the newest sample processed
+        self.entity = name if entity is None else entity
         self._warned = 0
         self._bad_logged = dict.fromkeys(BAD, 0)     # counts already written to Rerun
         # fresh filters and strategy, designed once (the Kalman design takes ~100 ms): a stream reset
@@ -122,6 +133,8 @@ class Monitor:
         self._fresh = (FeaturePipeline(self.settings), make_strategy(self.strategy_name, settings=self.settings,
                                                                      trigger=trigger))
         self._reset_stream(None)
+        if recorder is not None:
+            self.attach_recorder(recorder)
 
     # --- streams ---------------------------------------------------------------------------------
     def _reset_stream(self, sid, now: int = 0) -> None:
@@ -142,6 +155,9 @@ class Monitor:
         self.truth[:] = 0
         self.level[:] = -1
         self.truth_newest = -1
+        self._lane_state = 0     # the predicted-state lane starts afresh (0: nothing logged in this stream)
+        self._truth_prev = (-2, -1)   # (seq, level) of the last sample of the last truth message (recording)
+        self._switch_at.clear()
 
     def end_stream(self, why: str) -> None:
         """The plant's stream stopped (silence, or its liveliness token went): reset and wait."""
@@ -256,7 +272,8 @@ class Monitor:
             elif mode != m.mode and j == m.n - 1 and time.monotonic_ns() - self.cmd_seq_sent_ns > self.resend_ns:
                 self._command(mode, state, seq, t_sim, switch=False)   # the plant shows another mode: say it again
             t_ns = m.t_ns + j * m.period_ns
-            lat_us = (now_ns() - t_ns) / 1e3
+            tn = now_ns()
+            lat_us = (tn - t_ns) / 1e3
             if self.publish_state is not None and seq % self.decimate == 0:
                 self.publish_state(wire.pack(wire.monitor_state(self.sid, self.plant_sid, seq, t_ns, p, state, mode, lat_us)))
             te = time.perf_counter_ns()
@@ -270,11 +287,19 @@ class Monitor:
             self.state_counts[state] += 1
             self.counts["samples"] += 1
             if rec:
-                self._buf[self._nbuf] = (seq, t_sim, a, b, c, w, feats[0], feats[1], RMS[j], feats[2],
-                                         feats[3], p[0], p[1], p[2], p[3], state, 1.0 if mode == "adverse" else 0.0, lat_us)
-                self._nbuf += 1
-                if self._nbuf == LOG_BATCH:
-                    self.flush_log()
+                if state != self._lane_state:        # state changes always, whatever the decimation
+                    if not self._lane_state:
+                        self._lanes.append((seq, t_sim, tn, 0))   # a stream's first sample: the mode lane too
+                    self._lane_state = state
+                    self._lanes.append((seq, t_sim, tn, state))
+                if seq % self.log_every == 0:
+                    self._buf[self._nbuf] = (seq, t_sim, tn, a, b, c, w, feats[0], feats[1], RMS[j], feats[2],
+                                             feats[3], p[0], p[1], p[2], p[3], state, 1.0 if mode == "adverse" else 0.0,
+                                             lat_us)
+                    self._nbuf += 1
+                    if self._nbuf == LOG_BATCH:
+                        self.flush_log()
+                self._last_proc = (seq, tn)
             tf = time.perf_counter_ns()
             sn["strategy"] += td - tc
             sn["publish"] += te - td
@@ -296,6 +321,7 @@ class Monitor:
         del self._lat[:]
 
     def _command(self, mode, state, seq, t_sim, switch):
+        on = getattr(self, "adverse_on", None)    # for the recording: the episode a switch to normal closes
         self.cmd_seq_sent_ns = time.monotonic_ns()
         self.counts["commands"] += 1
         if switch:
@@ -310,8 +336,7 @@ class Monitor:
         if self.publish_cmd is not None:
             self.publish_cmd(wire.pack(wire.command(self.sid, self.counts["commands"], self.plant_sid, seq, mode, state)))
         if self.recorder is not None:
-            self.recorder.log_event(seq, t_sim, "commands/events",
-                                    f"command {self.counts['commands']}: {mode} (state {state}{', again' if not switch else ''})")
+            self._log_command(mode, state, seq, t_sim, switch, on)
 
     # --- ineffective switches: adverse episodes with no full ventilation in truth ---------------------
     def close_episode(self, off: int | None = None) -> None:
@@ -330,6 +355,8 @@ class Monitor:
             lv = self.level[np.arange(on, off) % self.H]
             self.episodes_judged += 1
             self.ineffective += not bool((lv == FULL).any())
+            if self.recorder is not None:
+                self._log_judgement(on, off, lv)
 
     # --- truth (simulation only) -----------------------------------------------------------------
     def on_truth(self, payload: bytes) -> None:
@@ -355,26 +382,21 @@ class Monitor:
                 off = a - t.seq
                 lv = t.level[off:off + b - a + 1]
                 self._set_truth(a, b, _KNOWN[lv], lv)
-                if self.recorder is not None:
-                    st = _KNOWN[lv]
-                    for q in np.flatnonzero(st):
-                        s = a + int(q)
-                        self._truth_row(s, t.t_sim + (s - t.seq) * t.period_ns * 1e-9, int(st[q]), int(lv[q]),
-                                        float(t.values[off + q, 1]))
                 self.truth_newest = max(self.truth_newest, b)
+            if self.recorder is not None:
+                self._log_truth(t, lo)
         budget = self.max_resolve   # samples one truth message may resolve: bounded work per message
         for a0, b0, st in t.resolve:
             if b0 > hi + self.jump_slack or b0 - a0 + 1 > budget:
                 self._bad("truth_bad", f"resolve {a0}..{b0} beyond the samples held (newest {hi})")
                 return
             a, b = max(a0, lo), min(b0, hi)
+            if self.recorder is not None and b0 >= lo:
+                self._log_resolve(max(a0, lo), b0, st, a0, b0, max(hi, t.seq + t.n - 1))
             if a > b:
                 continue
             budget -= b - a + 1
             self._set_truth(a, b, np.full(b - a + 1, st, np.int8), None)
-            if self.recorder is not None:
-                for s in range(a, b + 1):
-                    self._truth_row(s, s / self.rate, st, 1, float("nan"))
         self._judge_episodes()
 
     def _set_truth(self, a, b, st, lv):
@@ -388,31 +410,195 @@ class Monitor:
         self.acc_ok += int((pred[counted] == st[counted]).sum())
         self.truth[idx] = np.where(new, st, self.truth[idx])
 
-    def _truth_row(self, seq, t, state, level, beta):
-        t_ = self._tbuf
-        t_["seq"].append(seq)
-        t_["t"].append(t)
-        t_["state"].append(state)
-        t_["level"].append(level)
-        t_["beta_T"].append(beta)
-        if len(t_["seq"]) >= 10 * LOG_BATCH:
-            self.flush_log()
-
     # --- recording -------------------------------------------------------------------------------
+    # Everything below only writes to the recorder: nothing here feeds back into a decision.
+    def attach_recorder(self, recorder, entity: str | None = None) -> None:
+        """Log this thruster to `recorder` under `entity` (default self.entity: "<vessel>/<thruster>"):
+        the static series styles (names, one colour per state) are sent now, once."""
+        from monitor.recording import series_styles
+        self.recorder = recorder
+        if entity is not None:
+            self.entity = entity
+        self._keys = {}
+        for key, arch in series_styles().items():
+            recorder.log_static(self._key(key), arch)
+
+    def _key(self, key: str) -> str:
+        k = self._keys.get(key)
+        if k is None:
+            k = self._keys[key] = f"{self.entity.strip('/')}/{key}" if self.entity.strip("/") else key
+        return k
+
+    def _wall(self, seq) -> np.ndarray | int:
+        """Wall clock (UTC ns) when the monitor processed sample(s) `seq`: from the newest processed
+        sample, back or ahead at the sample rate (truth arrives within a message or two of its samples)."""
+        s0, mono = self._last_proc
+        base = time.time_ns() - time.monotonic_ns() + mono
+        return (base + (np.asarray(seq, np.int64) - s0) * (1e9 / self.rate)).astype(np.int64) \
+            if np.ndim(seq) else int(base + (int(seq) - s0) * 1e9 / self.rate)
+
+    def _event(self, seq: int, t_sim: float, text: str, level: str = "INFO", wall: int | None = None,
+               path: str = "events") -> None:
+        self.recorder.log_event(int(seq), float(t_sim), self._key(path), text, level,
+                                wall_ns=self._wall(seq) if wall is None else wall)
+
+    def _log_command(self, mode, state, seq, t_sim, switch, on) -> None:
+        n = self.counts["commands"]
+        wall = time.time_ns()
+        if not switch:
+            self._event(seq, t_sim, f"command {n}: {mode} again (the plant's samples still show the other mode)",
+                        wall=wall, path="commands/events")
+            return
+        if mode == "adverse":
+            self._switch_at[seq] = (t_sim, wall, self.switches)
+            text = f"switch {self.switches} to adverse (command {n}): predicted state {state} {STATE_SHORT[state]}"
+        else:
+            held = f" after {(seq - on) / self.rate:.2f} s in adverse" if on is not None else ""
+            text = f"switch back to normal (command {n}){held}: predicted state {state} {STATE_SHORT[state]}"
+        self._event(seq, t_sim, text, "WARN" if mode == "adverse" else "INFO", wall=wall)
+        self.recorder.log_states(self._key("lanes/mode"), seq, t_sim, [mode], wall_ns=wall)
+
+    def _log_judgement(self, on: int, off: int, lv: np.ndarray) -> None:
+        """An adverse episode was judged against the truth: the switch that opened it is flagged
+        "ineffective" (no full ventilation before the switch back), at the switch's own sample."""
+        t_sim, wall, k = self._switch_at.pop(on, (on / self.rate, None, "?"))
+        span = f"seq {on}..{off - 1}, {(off - on) / self.rate:.2f} s"
+        if (lv == FULL).any():
+            first = on + int(np.argmax(lv == FULL))
+            self._event(on, t_sim, f"switch {k} to adverse: justified, full ventilation at seq {first} "
+                                   f"in its adverse episode ({span})", wall=wall)
+        else:
+            self._event(on, t_sim, f"switch {k} to adverse: ineffective, no full ventilation in its adverse "
+                                   f"episode ({span})", "WARN", wall=wall)
+
+    def _log_truth(self, t, lo) -> None:
+        """Truth message t, its samples from lo on (the oldest held; samples a message or two ahead of the
+        newest received are recorded too: truth and motor samples travel on two keys): the dense rows
+        (every log_every-th sample), the ventilation onset/end events and the true-state lane."""
+        a, b = max(t.seq, lo), t.seq + t.n - 1
+        if a > b:
+            return
+        off = a - t.seq
+        lv = t.level[off:]
+        beta = t.values[off:, 1]
+        dt = t.period_ns * 1e-9
+        t0 = t.t_sim + off * dt
+        prev = self._truth_prev[1] if self._truth_prev[0] == a - 1 else -1   # level of a-1 (-1: unknown)
+        self._truth_prev = (b, int(lv[-1]))
+        seqs = np.arange(a, b + 1)
+        ts = t0 + (seqs - a) * dt
+        keep = seqs % self.log_every == 0
+        if keep.any():
+            st = _KNOWN[lv[keep]].astype(float)
+            st[st == 0] = np.nan                     # partial: the true state comes with its resolve entry
+            tb = self._tbuf
+            tb["seq"].append(seqs[keep])
+            tb["t"].append(ts[keep])
+            tb["wall"].append(self._wall(seqs[keep]))
+            tb["state"].append(st)
+            tb["level"].append(lv[keep].astype(float))
+            tb["beta_T"].append(np.asarray(beta, float)[keep])
+            if sum(x.size for x in tb["seq"]) >= 10 * LOG_BATCH:
+                self._flush_truth()
+        full = np.concatenate(([prev if prev >= 0 else 0], lv)).astype(np.int8)
+        idx = np.flatnonzero(full[1:] != full[:-1])
+        if prev < 0 and lv[0] != 1 and (not idx.size or idx[0] != 0):
+            idx = np.concatenate(([0], idx))      # the stream's first known true state, for the lane
+        ev_seq, ev_t, ev_text, ev_level, lane_seq, lane_t, lane_st = [], [], [], [], [], [], []
+        for q in idx.tolist():
+            old, new = int(full[q]), int(full[q + 1])
+            s = a + q
+            if new != 1:                           # levels none / full give the true state at once
+                lane_seq.append(s)
+                lane_t.append(ts[q])
+                lane_st.append(int(_KNOWN[new]))
+            if old == new:
+                continue
+            text = {(0, 1): "partial ventilation onset", (0, 2): "full ventilation onset",
+                    (1, 2): "full ventilation onset", (2, 1): "full ventilation ends: partial again",
+                    (1, 0): "ventilation ends", (2, 0): "ventilation ends"}[(old, new)]
+            ev_seq.append(s)
+            ev_t.append(ts[q])
+            ev_text.append(f"{text} (true level {old} -> {new}, beta_T {float(beta[q]):.3f})")
+            ev_level.append("WARN" if new == 2 else "INFO")
+        if ev_seq:
+            self.recorder.log_events(self._key("events"), ev_seq, ev_t, ev_text, ev_level, wall_ns=self._wall(ev_seq))
+        self._truth_lane_rows(lane_seq, lane_t, lane_st)
+
+    def _truth_lane_rows(self, seqs, ts, states) -> None:
+        rows = [(s, t, st) for s, t, st in zip(seqs, ts, states)]
+        if rows:
+            self.recorder.log_states(self._key("lanes/truth"), [r[0] for r in rows], [r[1] for r in rows],
+                                     [r[2] for r in rows], wall_ns=self._wall([r[0] for r in rows]))
+
+    def _log_resolve(self, a, b, st, a0, b0, hi) -> None:
+        """A resolve entry: partial samples a0..b0 (held: a..b) turned out state st (2: full followed, 4: not)."""
+        seqs = np.arange(a - a % self.log_every + (self.log_every if a % self.log_every else 0), b + 1, self.log_every)
+        if seqs.size:
+            rb = self._rbuf
+            rb["seq"].append(seqs)
+            rb["t"].append(seqs / self.rate)
+            rb["wall"].append(self._wall(seqs))
+            rb["state"].append(np.full(seqs.size, float(st)))
+            if sum(x.size for x in rb["seq"]) >= 10 * LOG_BATCH:
+                self._flush_truth()
+        outcome = {2: "became full", 4: "did not become full"}.get(int(st), "resolved")
+        at = min(b0 + 1, hi)
+        self._event(at, at / self.rate, f"partial ventilation seq {a0}..{b0} ({(b0 - a0 + 1) / self.rate:.2f} s) "
+                                        f"{outcome}: true state {st} {STATE_SHORT.get(int(st), '?')}",
+                    "WARN" if st == 2 else "INFO")
+        self.recorder.log_states(self._key("lanes/truth"), a, a / self.rate, [int(st)], wall_ns=self._wall(a))
+
+    def _flush_truth(self) -> None:
+        for buf, cols in ((self._tbuf, (("state", "state/truth"), ("level", "truth/level"), ("beta_T", "truth/beta_T"))),
+                          (self._rbuf, (("state", "state/truth"),))):
+            if buf["seq"]:
+                cat = {k: np.concatenate(v) for k, v in buf.items()}
+                self.recorder.log_rows(cat["seq"], cat["t"], {self._key(key): cat[k] for k, key in cols},
+                                       wall_ns=cat["wall"])
+                for v in buf.values():
+                    v.clear()
+
+    def _flush_lanes(self) -> None:
+        lanes, self._lanes = self._lanes, []
+        if not lanes:
+            return
+        off = time.time_ns() - time.monotonic_ns()
+        pred = [r for r in lanes if r[3]]
+        for r in lanes:
+            if not r[3]:    # a stream's first sample: its drive mode (a new plant starts in normal)
+                self.recorder.log_states(self._key("lanes/mode"), r[0], r[1], ["normal"], wall_ns=int(r[2]) + off)
+        if pred:
+            self.recorder.log_states(self._key("lanes/predicted"), [r[0] for r in pred], [r[1] for r in pred],
+                                     [r[3] for r in pred], wall_ns=[int(r[2]) + off for r in pred])
+
     def flush_log(self):
         if self.recorder is None:
             return
         if self._nbuf:
             b = self._buf[:self._nbuf]
-            self.recorder.log_rows(b[:, 0].astype(np.int64), b[:, 1], {k: b[:, j] for j, k in enumerate(LOG_COLUMNS) if j >= 2})
+            wall = b[:, 2].astype(np.int64) + (time.time_ns() - time.monotonic_ns())
+            self.recorder.log_rows(b[:, 0].astype(np.int64), b[:, 1],
+                                   {self._key(k): b[:, j] for j, k in enumerate(LOG_COLUMNS) if j >= 3}, wall_ns=wall)
             self._nbuf = 0
-        t = self._tbuf
-        if t["seq"]:
-            self.recorder.log_rows(t["seq"], t["t"], {"state/truth": np.asarray(t["state"], float),
-                                                      "truth/level": np.asarray(t["level"], float),
-                                                      "truth/beta_T": np.asarray(t["beta_T"], float)})
-            for v in t.values():
-                v.clear()
+        self._flush_lanes()
+        self._flush_truth()
+
+    def log_final(self, s: dict, recording: str | None) -> None:
+        """The thruster's summary as the last event, at its last sample (seq, sim_time, wall clock)."""
+        if self.recorder is None:
+            return
+        self.flush_log()
+        seq = max(self.newest, 0)
+        acc = s.get("accuracy_vs_truth")
+        c = s["counts"]
+        text = (f"summary: {c['samples']} samples ({c['lost']} lost, {s['bad']} bad), accuracy vs truth "
+                + (f"{acc:.3f} over {s['samples_with_truth']} samples" if acc is not None else "n/a")
+                + f", {s['switches']} switches to adverse ({'n/a' if s['ineffective_switches'] is None else s['ineffective_switches']}"
+                  f" ineffective), "
+                  f"{c['commands']} commands, latency p50 {s['latency_us']['p50']:.0f} us p99 {s['latency_us']['p99']:.0f} us"
+                + (f"; recording {recording}" if recording else ""))
+        self._event(seq, seq / self.rate, text, wall=self._wall(seq))
 
     def log_bad_counts(self) -> None:
         """Bad messages since the last call, per kind, as one row (called once per second)."""
@@ -421,8 +607,9 @@ class Monitor:
             self._bad_logged = {k: self.counts[k] for k in BAD}
             return
         self._bad_logged = {k: self.counts[k] for k in BAD}
-        self.recorder.log_rows(max(self.newest, 0), max(self.newest, 0) / self.rate,
-                               {f"input/bad/{k}": float(v) for k, v in new.items()})
+        seq = max(self.newest, 0)
+        self.recorder.log_rows(seq, seq / self.rate, {self._key(f"input/bad/{k}"): float(v) for k, v in new.items()},
+                               wall_ns=time.time_ns())
 
     # --- summary -----------------------------------------------------------------------------------
     def predicted_states(self, a: int, b: int) -> np.ndarray:
@@ -498,15 +685,47 @@ class ChannelInbox:
 INBOXES = {"block": CallbackInbox, "spin": ChannelInbox}
 
 
-def _recorder(a, segment_s):
-    from monitor.recording import Recorder
+def _recorder(a, segment_s, roots, name):
+    """One recorder (one stream, one recording) for every thruster of this process; the blueprint has a
+    tab per thruster root."""
+    from monitor.recording import Recorder, default_blueprint
+    bp = default_blueprint(roots)
     if a.rerun:
-        return Recorder(a.rerun, "save", recording_id=None, prefix="", segment_s=segment_s)
+        return Recorder(a.rerun, "save", recording_id=None, prefix="", segment_s=segment_s, blueprint=bp, name=name)
     if a.rerun_spawn:
-        return Recorder("", "spawn")
+        return Recorder("", "spawn", blueprint=bp, name=name)
     if a.rerun_connect:
-        return Recorder(a.rerun_connect, "connect")
+        return Recorder(a.rerun_connect, "connect", blueprint=bp, name=name)
     return None
+
+
+def recording_properties(a, mon: "Monitor", names, sid) -> dict:
+    """The recording's properties: the run (what the caller says, e.g. condition, sea, seed, plus the
+    vessel, thrusters, strategy, decimation), the model (path relative to the working directory, its
+    manifest's name and feature set) and the software versions."""
+    import platform
+    import socket
+    import sys
+
+    import rerun
+    import xgboost
+
+    from monitor.recording import relpath
+    from propvent import __version__
+    man = mon.manifest or {}
+    run_props = dict(getattr(a, "recording_property", None) or [])
+    run_props.update({"vessel": a.vessel, "thrusters": ",".join(names), "strategy": a.strategy,
+                      "recorded_every_k_samples": mon.log_every, "sample_rate_hz": mon.rate,
+                      "monitor_incarnation": sid, "host": socket.gethostname(),
+                      "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
+    model = {"path": relpath(mon.model_path), "name": man.get("name") or Path(mon.model_path).stem,
+             "variant": mon.settings.variant, "kind": man.get("model_kind", "states"),
+             "features": ",".join(mon.settings.feature_names)}
+    if a.strategy == "horizon" and getattr(a, "trigger_model", None):
+        model["trigger"] = relpath(a.trigger_model)
+    software = {"propvent": __version__, "rerun_sdk": rerun.__version__, "python": platform.python_version(),
+                "xgboost": xgboost.__version__, "numpy": np.__version__, "platform": sys.platform}
+    return {"run": run_props, "model": model, "software": software}
 
 
 def _status_line(mons, since, prev) -> str:
@@ -576,8 +795,17 @@ def run(a) -> dict:
     except BaseException:
         session.close()
         raise
-    rec = _recorder(a, float(mcfg["recording_segment"]))
-    mons[0].recorder = rec
+    roots = [f"{a.vessel}/{n}" for n in names]
+    decim = getattr(a, "rerun_decimate", None) or int(mcfg["recording_decimate"])
+    props = dict(getattr(a, "recording_property", None) or [])
+    rec_name = " ".join([f"{a.vessel} {','.join(names)}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
+    rec = _recorder(a, float(mcfg["recording_segment"]), roots, rec_name)
+    if rec is not None:
+        for name, values in recording_properties(a, mons[0], names, sid).items():
+            rec.set_property(name, {**values, "recorded_every_k_samples": decim} if name == "run" else values)
+        for m, root in zip(mons, roots):
+            m.log_every = decim
+            m.attach_recorder(rec, root)
     hb_pubs = []
     for k, key in enumerate(keys):
         mons[k].publish_cmd = net.publisher(session, key["cmd"], "control").put
@@ -695,13 +923,26 @@ def run(a) -> dict:
             s.undeclare()
         session.close()
         if rec is not None:
-            rec.log_event(mons[0].newest if mons[0].newest > 0 else 0, 0.0, "events/summary", json.dumps(summary)[:2000])
+            from monitor.recording import relpath
+            where = relpath(rec.target) if a.rerun else None
+            for m, s in zip(mons, summaries_of(summary, names)):
+                m.log_final(s, where)
+            rec.set_property("summary", {
+                "samples": summary["counts"]["samples"], "lost": summary["counts"]["lost"], "bad": summary["bad"],
+                "switches": summary["switches"], "commands": summary["counts"]["commands"],
+                "ineffective_switches": sum(m.ineffective for m in mons), "uptime_s": round(summary["uptime_s"], 1),
+                **{f"accuracy_{n}": s.get("accuracy_vs_truth") for n, s in zip(names, summaries_of(summary, names))}})
             rec.close()
         if a.summary_json:
             tmp = f"{a.summary_json}.tmp"
             Path(tmp).write_text(json.dumps(summary, indent=1))
             os.replace(tmp, a.summary_json)
     return summary
+
+
+def summaries_of(summary: dict, names) -> list[dict]:
+    """Per-thruster summaries of a run's summary (one thruster: the summary itself)."""
+    return [summary["thrusters"][n] for n in names] if "thrusters" in summary else [summary]
 
 
 def _rss_mb() -> float | None:

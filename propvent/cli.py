@@ -54,6 +54,25 @@ def positive_int(text: str) -> int:
     return v
 
 
+def nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+def key_value(text: str) -> tuple[str, str]:
+    """'condition=12' -> ('condition', '12'); the value may hold '=' and ',' (wind=20,period=12,hs=5)."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or not key.replace("_", "").replace("-", "").isalnum():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE with a word as KEY (condition=12)")
+    return key, value.strip()
+
+
 def positive_list(kind):
     """Comma-separated positive numbers ('1,4,16'); returned as the text, checked here."""
     def check(text: str) -> str:
@@ -265,6 +284,12 @@ def _monitor(p, rt):
                         "split a fleet through one router, each with its own key expressions")
     p.add_argument("--receive", choices=("block", "spin"), default=rt["monitor"]["receive"],
                    help="block: wait for samples; spin: poll without sleeping (lowest latency, one busy core)")
+    p.add_argument("--rerun-decimate", type=positive_int, default=rt["monitor"]["recording_decimate"], metavar="K",
+                   help="record every K-th sample of the dense series [samples] (events, commands and state changes "
+                        "always; configs/runtime.toml [monitor] recording_decimate)")
+    p.add_argument("--recording-property", action="append", type=key_value, default=[], metavar="KEY=VALUE",
+                   help="a property of the run stored with the recording (repeatable), e.g. condition=12, sea=regular, "
+                        "seed=0 (default: none; model, strategy and versions are always stored)")
     _zenoh(p, rt)
 
 
@@ -307,9 +332,23 @@ def _drill(p, rt):
 
 
 def _review(p, rt):
+    m = rt["monitor"]
     p.add_argument("file", help="recording (.rrd), a folder of segments, or one segment, written by the monitor")
-    p.add_argument("--summary", action="store_true",
-                   help="print entities, row counts and time ranges instead of opening the viewer")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--summary", action="store_true",
+                   help="print properties, entities, row counts, time ranges and the events instead of opening the viewer")
+    g.add_argument("--web", action="store_true",
+                   help="no display needed: serve the recording with Rerun's web viewer, print the URL, run until Ctrl-C")
+    p.add_argument("--max-events", type=nonneg_int, default=m["review_max_events"], metavar="N",
+                   help="with --summary: list at most N events (0: all)")
+    p.add_argument("--bind", default=m["review_bind"], metavar="ADDR",
+                   help="with --web: the address the web viewer and its gRPC server listen on")
+    p.add_argument("--web-port", type=nonneg_int, default=m["review_web_port"], metavar="PORT",
+                   help="with --web: TCP port of the web viewer's HTTP server (0: any free port)")
+    p.add_argument("--grpc-port", type=nonneg_int, default=m["review_grpc_port"], metavar="PORT",
+                   help="with --web: TCP port of the gRPC server the page loads the data from (0: any free port)")
+    p.add_argument("--server-memory-limit", default=m["review_server_memory"], metavar="SIZE",
+                   help="with --web: memory the gRPC server keeps of the recording (%% of RAM or e.g. 4GiB)")
 
 
 # name: (help, options, "module:function" run with the parsed arguments)
@@ -317,7 +356,8 @@ COMMANDS = {
     "demo": ("plant + monitor over Zenoh in closed loop, Rerun recording, summary", _demo, "propvent.demo:main"),
     "sim": ("real-time plant: publishes motor samples over Zenoh, obeys switch commands", _sim, "propvent.cli:run_sim"),
     "monitor": ("live monitor: classify every sample, switch, log to Rerun", _monitor, "monitor.live:main"),
-    "review": ("open a Rerun recording, or --summary to print what it holds", _review, "monitor.recording:cmd_review"),
+    "review": ("open a Rerun recording (--web: in a browser, for a machine without a display), or --summary to print "
+               "what it holds and its events", _review, "monitor.recording:cmd_review"),
     "dataset": ("batch-generate Parquet datasets", _dataset, "propvent.cli:run_dataset"),
     "tune": ("POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)", _tune, "training.tune:tune_main"),
     "train": ("fit and save a model with its manifest", _train, "training.tune:train_main"),

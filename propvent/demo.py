@@ -94,8 +94,11 @@ def main(a) -> int:
         return 2
     summary_file, sim_file = work / "monitor.json", work / "sim.json"
     common = ["--connect", endpoint, "--vessel", a.vessel, "--thruster", a.thruster]
+    props = [f"condition={a.condition}", f"sea={a.sea}", f"seed={a.seed}", f"duration_s={a.duration:g}",
+             "plant=simulated (propvent sim)", "source=propvent demo"]   # stored with the recording
     mon = subprocess.Popen(propvent_cmd("monitor", "--model", str(model), "--strategy", a.strategy, *trigger_args, "--rerun", rrd,
-                                        "--summary-json", str(summary_file), "--zenoh-config", creds["monitor"], *common),
+                                        "--summary-json", str(summary_file), "--zenoh-config", creds["monitor"], *common,
+                                        *(x for prop in props for x in ("--recording-property", prop))),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sim = subprocess.Popen(propvent_cmd("sim", "--condition", a.condition, "--duration", str(a.duration), "--sea", a.sea,
                                         "--seed", str(a.seed), "--wait-monitor", "60", "--summary-json", str(sim_file),

@@ -16,7 +16,7 @@ import pytest
 from conftest import ROOT, propvent_cmd, run_propvent
 from monitor.live import BAD, Monitor
 from monitor.pipeline import FeaturePipeline
-from monitor.recording import recording_files, summarize
+from monitor.recording import recording_files, summarize_files
 from plant_sim.dataset import simulate
 from core import conditions, config, net, wire
 from monitor.model_file import load_model
@@ -248,10 +248,19 @@ def test_closed_loop_over_zenoh_with_recording(small_model, endpoint, tmp_path, 
     # the recording (segments) holds the expected entities and passes rerun's own check
     files = recording_files(rrd)
     assert files and summary["recording"] == str(tmp_path / "run")
-    info = summarize(files[0])
+    info = summarize_files(files)
+    root = "/fantasy/pod1/"     # <vessel>/<thruster>/ (docs/recordings.md)
     for e in ("signals/i_a", "signals/speed_rpm", "features/i_rms", "features/domega", "state/predicted",
-              "state/p/2", "state/truth", "commands/mode", "latency/end_to_end_us"):
-        assert any(k.strip("/") == e for k in info["entities"]), (e, list(info["entities"]))
+              "state/p/2", "state/truth", "truth/level", "truth/beta_T", "commands/mode", "latency/end_to_end_us",
+              "lanes/predicted", "lanes/truth", "lanes/mode", "events"):
+        assert root + e in info["entities"], (e, list(info["entities"]))
+    assert info["timelines"] == ["seq", "sim_time", "wall_time"]
+    assert info["entities"][root + "state/p/2"]["names"] == ["p(partial->full)"]    # named series, read back
+    assert info["properties"]["model"]["variant"] and info["properties"]["software"]["rerun_sdk"]
+    assert info["properties"]["summary"]["samples"] == 8000
+    texts = [ev["text"] for ev in info["events"]]
+    assert any(t.startswith("switch 1 to adverse") for t in texts) and any(t.startswith("summary:") for t in texts)
+    assert all(ev["wall_time"] is not None for ev in info["events"])
     for f in files:
         assert subprocess.run([str(RERUN), "rrd", "verify", str(f)], capture_output=True).returncode == 0
 

@@ -167,4 +167,4 @@ def test_segments_each_verify_and_review_shows_them_all(tmp_path, capsys):
         assert subprocess.run([str(RERUN_CLI), "rrd", "verify", str(f)], capture_output=True).returncode == 0
     assert propvent_main(["review", str(files[0]), "--summary"]) == 0
     out = capsys.readouterr().out
-    assert out.count("recording ") == len(files) and f"{len(files)} of {len(files)} segments read" in out
+    assert f"({len(files)} segments)" in out and f"{len(files)} of {len(files)} segments read" in out

@@ -589,7 +589,7 @@ class Monitor:
         if self.recorder is None:
             return
         self.flush_log()
-        seq = max(self.newest, 0)
+        seq = self._last_proc[0]      # the last sample processed (a stream that ended was reset: newest -1)
         acc = s.get("accuracy_vs_truth")
         c = s["counts"]
         text = (f"summary: {c['samples']} samples ({c['lost']} lost, {s['bad']} bad), accuracy vs truth "
@@ -598,7 +598,7 @@ class Monitor:
                   f" ineffective), "
                   f"{c['commands']} commands, latency p50 {s['latency_us']['p50']:.0f} us p99 {s['latency_us']['p99']:.0f} us"
                 + (f"; recording {recording}" if recording else ""))
-        self._event(seq, seq / self.rate, text, wall=self._wall(seq))
+        self._event(seq, seq / self.rate, text, wall=time.time_ns())
 
     def log_bad_counts(self) -> None:
         """Bad messages since the last call, per kind, as one row (called once per second)."""

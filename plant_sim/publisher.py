@@ -26,6 +26,7 @@ counted per reason and never applied.
 from __future__ import annotations
 
 import collections
+import copy
 import json
 import logging
 import math
@@ -271,6 +272,9 @@ class RealtimePlant:
         """Publish until `duration` s of samples are out (None: until stopped)."""
         total = None if duration is None else int(round(duration * self.rate))
         period_ns = self._period_ns
+        # warm up on a copy before the clock starts: the compiled step loads on its first call (~1-2 s
+        # here), which would make the first second of samples late
+        copy.deepcopy(self.plant).step(1)
         t0 = self._t0 = time.monotonic_ns() + int(start_delay * 1e9)
         cpu0 = time.process_time()
         next_status = time.monotonic() + status_every

@@ -303,6 +303,8 @@ def _demo(p, rt):
     p.add_argument("--listen", default=None, metavar="ENDPOINT",
                    help=f"endpoint of the demo's router (default: {rt['zenoh']['default_endpoint']})")
     p.add_argument("--rerun", default="runs/demo.rrd", metavar="FILE.rrd", help="recording path")
+    p.add_argument("--rerun-decimate", type=positive_int, default=rt["monitor"]["recording_decimate"], metavar="K",
+                   help="record every K-th sample of the dense series [samples] (events and state changes always)")
     p.add_argument("--model", default=None, help="model name or .ubj path (default: the shipped model)")
     p.add_argument("--strategy", choices=STRATEGIES_LIVE, default="predict", help=STRATEGY_HELP)
     p.add_argument("--trigger-model", default=None, help="horizon trigger model for --strategy horizon (default: the shipped one)")

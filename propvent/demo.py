@@ -97,6 +97,7 @@ def main(a) -> int:
     props = [f"condition={a.condition}", f"sea={a.sea}", f"seed={a.seed}", f"duration_s={a.duration:g}",
              "plant=simulated (propvent sim)", "source=propvent demo"]   # stored with the recording
     mon = subprocess.Popen(propvent_cmd("monitor", "--model", str(model), "--strategy", a.strategy, *trigger_args, "--rerun", rrd,
+                                        "--rerun-decimate", str(a.rerun_decimate),
                                         "--summary-json", str(summary_file), "--zenoh-config", creds["monitor"], *common,
                                         *(x for prop in props for x in ("--recording-property", prop))),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

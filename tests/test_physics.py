@@ -5,10 +5,10 @@ inflow, and the loading dependence of ventilation inception (issue 8)."""
 import numpy as np
 import pytest
 
-from plant_sim import physics as ph
+from plant_sim import motion_check, physics as ph
 from plant_sim.dataset import simulate
 from plant_sim.plant import Condition, Plant
-from plant_sim.sea import SeaResponse, WaveComponents, panel_table, regular_components
+from plant_sim.sea import SeaResponse, WaveComponents, panel_table
 from core import conditions, config
 
 P = config.plant_params()
@@ -37,14 +37,7 @@ def jensen_closed_form(T):
 
 def relative_motion(T, phase=True, hydro="jensen", hull="hull"):
     """|zeta(x_p) - (heave + x_p pitch)| per unit wave amplitude from plant_sim.sea."""
-    comps = regular_components(2.0, T)          # a = 1 m
-    sea = SeaResponse(comps, P["ship"], P["environment"], U, hydro, hull)
-    k = comps.omega**2 / G
-    stern = sea.heave_c + XP * sea.pitch_c
-    if not phase:   # the old code: the excitation's modulus with zero phase
-        fac = ph.strip_excitation_factor(k, B, d, sea.we / comps.omega)
-        stern = stern / (fac / np.abs(fac))
-    return float(np.abs(np.exp(1j * k * XP) - stern)[0])
+    return motion_check.relative_motion(T, P, phase, hydro, hull)
 
 
 @pytest.mark.parametrize("T", [6.0, 9.0, 11.0, 13.0, 15.0, 20.0])

@@ -141,6 +141,19 @@ class Histogram:
                 return min(self.lo * 10 ** ((k + 1) / self.per), self.max)
         return self.max
 
+    def bins(self) -> dict:
+        """The non-empty bins, for a CDF plot: {"upper_edges": [...], "counts": [...]} (same units as add)."""
+        ks = [k for k, c in enumerate(self.counts) if c]
+        return {"upper_edges": [self.lo * 10 ** ((k + 1) / self.per) for k in ks], "counts": [self.counts[k] for k in ks]}
+
+    def merge(self, other: "Histogram") -> None:
+        """Add another histogram of the same bins (several thrusters into one)."""
+        if (other.lo, other.per, other.nbins) != (self.lo, self.per, self.nbins):
+            raise ValueError("Histogram.merge: different bins")
+        self.counts = [a + b for a, b in zip(self.counts, other.counts)]
+        self.n += other.n
+        self.max = max(self.max, other.max)
+
     def summary(self, qs=(50, 90, 99)) -> dict | None:
         if self.n == 0:
             return None

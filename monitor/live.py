@@ -632,6 +632,7 @@ class Monitor:
             "switches": self.switches, "ineffective_switches": self.ineffective if self.episodes_judged else None,
             "state_share": {str(s): self.state_counts[s] / total for s in range(1, 5)},
             "latency_us": {k: lat[k] for k in ("p50", "p90", "p99", "max")},
+            "latency_bins_us": self.latency.bins(),
             "stage_us_per_sample": {k: v / n / 1e3 for k, v in self.stage_ns.items()},
             "compute_us_per_sample": sum(self.stage_ns.values()) / n / 1e3,
             "classifier_backend": self.classifier.backend,
@@ -857,6 +858,12 @@ def run(a) -> dict:
             summary["counts"] = {c: sum(s["counts"][c] for s in summaries) for c in summaries[0]["counts"]}
             summary["bad"] = sum(s["bad"] for s in summaries)
             summary["switches"] = sum(s["switches"] for s in summaries)
+            every = Histogram()      # the latency of every thruster's samples, not the first one's
+            for m in mons:
+                every.merge(m.latency)
+            if every.n:
+                summary["latency_us"] = {k: v for k, v in every.summary((50, 90, 99)).items() if k != "n"}
+                summary["latency_bins_us"] = every.bins()
         summary["recording"] = str(rec.target) if rec is not None and a.rerun else None
         return summary
 

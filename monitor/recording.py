@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core import constants
 from core.constants import STATE_SHORT
 
 MODES = ("save", "spawn", "connect")
@@ -59,8 +60,13 @@ TIMELINES = ("seq", "sim_time", "wall_time")
 
 # One colour per ventilation state and per drive mode (Okabe-Ito, readable for colour-blind eyes):
 # the series p(state), the state lanes and the events use these; the one place they are defined.
-STATE_COLORS = {1: 0x009E73FF, 2: 0xE69F00FF, 3: 0xD55E00FF, 4: 0x56B4E9FF}   # RGBA
-MODE_COLORS = {"normal": 0x999999FF, "adverse": 0xCC79A7FF}
+def rgba(hex_colour: str) -> int:
+    """'#009E73' -> 0x009E73FF (Rerun's RGBA as one integer)."""
+    return (int(hex_colour.lstrip("#"), 16) << 8) | 0xFF
+
+
+STATE_COLORS = {s: rgba(c) for s, c in constants.STATE_COLORS.items()}
+MODE_COLORS = {m: rgba(c) for m, c in constants.MODE_COLORS.items()}
 STATE_AXIS = "1 none, 2 partial->full, 3 full, 4 partial->none"
 
 

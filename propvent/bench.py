@@ -108,7 +108,7 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
         "rate_hz": rate, "thrusters": thrusters, "receive": receive, "batch": batch, "duration_s": duration,
         "samples_expected": expected, "samples_received": m["counts"]["samples"], "lost": m["counts"]["lost"],
         "missing": expected - m["counts"]["samples"],
-        "latency_to_monitor_output_us": m["latency_us"],
+        "latency_to_monitor_output_us": m["latency_us"], "latency_bins_us": m.get("latency_bins_us"),
         "latency_back_at_plant_us": pr["state_back_us"], "command_back_us": pr["command_back_us"],
         "command_applied_us": s.get("command_applied_us"),
         "monitor_compute_us_per_sample": m["compute_us_per_sample"], "stage_us_per_sample": m["stage_us_per_sample"],
@@ -406,7 +406,26 @@ def main(a) -> int:
     md = markdown(res)
     (out / "bench.md").write_text(md)
     print(md)
+    cdf = latency_figure(res["runs"], out / "latency_cdf.png")
+    if cdf:
+        print(f"bench: latency CDF {cdf}")
     return 0
+
+
+def latency_figure(runs: list[dict], path: Path) -> Path | None:
+    """The latency CDF of every run (sample's scheduled time to the monitor's output), if matplotlib
+    is installed (the [reports] extra; it also comes with filterpy)."""
+    try:
+        from training import figures
+        figures.plt()
+    except RuntimeError:
+        print("bench: no matplotlib, no latency CDF (pip install -e '.[reports]')", file=sys.stderr)
+        return None
+    curves = {f"{r['rate_hz']:g} Hz x {r['thrusters']}, batch {r['batch'] or 'auto'}, {r['receive']}":
+              (r["latency_bins_us"]["upper_edges"], r["latency_bins_us"]["counts"]) for r in runs if r.get("latency_bins_us")}
+    if not curves:
+        return None
+    return figures.latency_cdf(curves, path, "propvent bench: latency to the monitor's output")
 
 
 if __name__ == "__main__":  # helper processes of the echo baseline

@@ -21,3 +21,6 @@ def test_bench_writes_its_tables(small_model, tmp_path):
     md = (out / "bench.md").read_text()
     assert "monitor-added p50 vs echo" in md and "Thrusters x batch" in md and "Thrusters at 1 kHz" in md
     assert md in r.stdout
+    # the latency CDF (issue 12), drawn from the monitor's histogram of every run
+    assert all(sum(run["latency_bins_us"]["counts"]) == run["samples_received"] for run in res["runs"])
+    assert (out / "latency_cdf.png").stat().st_size > 10_000

@@ -6,6 +6,7 @@ environment through a path entry (no network). The checkout's editable install i
 a path entry does not run that directory's .pth files, so `import propvent` can only find the wheel."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -23,8 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def installed(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("install")
     wheels = tmp / "wheels"
+    had_build = (ROOT / "build").exists()
     r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w",
                         str(wheels), str(ROOT)], capture_output=True, text=True, timeout=300)
+    if not had_build:           # setuptools builds in the checkout: leave it as it was
+        shutil.rmtree(ROOT / "build", ignore_errors=True)
     assert r.returncode == 0, r.stderr[-2000:]
     wheel = next(wheels.glob("propvent-*.whl"))
     env_dir = tmp / "venv"

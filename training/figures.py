@@ -7,9 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.constants import STATE_SHORT
-
-STATE_COLOURS = {1: "#4c9f70", 2: "#e08a1e", 3: "#c0392b", 4: "#3b7dd8"}   # none, partial->full, full, partial->none
+from core.constants import STATE_COLORS, STATE_SHORT
 
 
 def plt():
@@ -103,7 +101,7 @@ def episode_timeseries(s: dict, path: Path, title: str, rate: float, window: tup
     ax = axes[4]
     if "p" in s:
         pr = np.asarray(s["p"])[sl]
-        ax.stackplot(t, pr.T, colors=[STATE_COLOURS[k] for k in (1, 2, 3, 4)],
+        ax.stackplot(t, pr.T, colors=[STATE_COLORS[k] for k in (1, 2, 3, 4)],
                      labels=[STATE_SHORT[k] for k in (1, 2, 3, 4)])
         ax.legend(fontsize=6, loc="upper right", ncol=4)
     ax.set_ylabel("p(state)")

@@ -712,7 +712,7 @@ def recording_properties(a, mon: "Monitor", names, sid) -> dict:
     import xgboost
 
     from monitor.recording import relpath
-    from propvent import __version__
+    from core import __version__
     man = mon.manifest or {}
     run_props = dict(getattr(a, "recording_property", None) or [])
     run_props.update({"vessel": a.vessel, "thrusters": ",".join(names), "strategy": a.strategy,

@@ -1,2 +1,4 @@
 """propvent: real-time identification and prediction of propeller ventilation."""
-__version__ = "0.1.0"
+from core import __version__
+
+__all__ = ["__version__"]

@@ -24,44 +24,27 @@ STRATEGY_HELP = ("predict: switch on states 2-3 (the paper); horizon: on p(full 
 
 # --- argument types: checked at parse time, one line on error --------------------------------
 
-def positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number > 0")
-    return v
+def _number(kind, lowest: float, strict: bool):
+    """An argparse type: `kind` ('1.5' -> float, '3' -> int), finite, > lowest (strict) or >= lowest."""
+    what = "a number" if kind is float else "a whole number"
+    bound = (f"> {lowest:g}" if strict else f">= {lowest:g}") if kind is float else f">= {int(lowest) + strict}"
+
+    def check(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+        if not (math.isfinite(v) and (v > lowest if strict else v >= lowest)):
+            raise argparse.ArgumentTypeError(f"{text!r} must be {'a finite number ' if kind is float else ''}{bound}")
+        return v
+    check.__name__ = f"{'positive' if strict else 'nonneg'}_{kind.__name__}"
+    return check
 
 
-def nonneg_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return v
-
-
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return v
-
-
-def nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
+positive_float = _number(float, 0.0, strict=True)
+nonneg_float = _number(float, 0.0, strict=False)
+positive_int = _number(int, 0, strict=True)
+nonneg_int = _number(int, 0, strict=False)
 
 
 def key_value(text: str) -> tuple[str, str]:

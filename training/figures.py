@@ -21,6 +21,13 @@ def plt():
     return pyplot
 
 
+def _save(p, fig, path: Path, dpi: int) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    p.close(fig)
+    return path
+
+
 def confusion_heatmap(conf, path: Path, title: str, normalise: bool = True) -> Path:
     """Confusion matrix (rows true state 1..4, columns predicted), as row shares with the counts."""
     p = plt()
@@ -39,10 +46,7 @@ def confusion_heatmap(conf, path: Path, title: str, normalise: bool = True) -> P
                     color="white" if share[i, j] > 0.6 else "black")
     fig.colorbar(im, ax=ax, fraction=0.046, label="share of the true state's rows" if normalise else "rows")
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    p.close(fig)
-    return path
+    return _save(p, fig, path, 110)
 
 
 def control_eval_comparison(summary: dict, path: Path, subset: str = "all") -> Path:
@@ -65,10 +69,7 @@ def control_eval_comparison(summary: dict, path: Path, subset: str = "all") -> P
             ax.tick_params(axis="x", labelsize=8, rotation=20)
             ax.grid(axis="y", alpha=0.3)
     fig.suptitle("Closed loop: switching strategies (grey: references never / oracle)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    p.close(fig)
-    return path
+    return _save(p, fig, path, 110)
 
 
 def episode_timeseries(s: dict, path: Path, title: str, rate: float, window: tuple[float, float] | None = None) -> Path:
@@ -114,10 +115,7 @@ def episode_timeseries(s: dict, path: Path, title: str, rate: float, window: tup
     for a in axes:
         a.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    p.close(fig)
-    return path
+    return _save(p, fig, path, 100)
 
 
 def latency_cdf(curves: dict, path: Path, title: str) -> Path:
@@ -135,7 +133,4 @@ def latency_cdf(curves: dict, path: Path, title: str) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    p.close(fig)
-    return path
+    return _save(p, fig, path, 110)

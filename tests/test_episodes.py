@@ -51,3 +51,5 @@ def test_score_and_threshold():
     p[0] = 0.6                                  # one false alarm above 0.5, none above 0.65
     thr = ep.threshold_for_false_alarm_rate(Y, p, T, max_per_min=0.0, candidates=[0.5, 0.7, 0.95])
     assert thr["threshold"] == 0.7 and thr["warned_0_5s"] == 0.0
+    none = ep.threshold_for_false_alarm_rate(Y, p, T, max_per_min=-1.0, candidates=[0.5, 0.7, 0.95])
+    assert none["threshold"] == 0.95 and none["false_alarms_per_min"] == 0.0 and "note" in none   # what it scores

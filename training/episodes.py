@@ -132,13 +132,14 @@ def threshold_for_false_alarm_rate(y, p, t, group=None, max_per_min: float = 0.1
     ones); returns {"threshold", "false_alarms_per_min", "warned_0_5s", "warned_1s"} of the choice."""
     p = np.asarray(p, float)
     cands = np.asarray(candidates if candidates is not None else np.round(np.linspace(0.05, 0.95, 19), 3))
-    best = None
+    s = None
     for thr in sorted(cands):
         s = score(y, y, p >= thr, t, group, row_dt)
         fa = s["false_alarms_per_min"]
         if fa is not None and fa <= max_per_min:
-            best = {"threshold": float(thr), "false_alarms_per_min": fa, "warned_0_5s": s["warned_0_5s"],
+            return {"threshold": float(thr), "false_alarms_per_min": fa, "warned_0_5s": s["warned_0_5s"],
                     "warned_1s": s["warned_1s"]}
-            break
-    return best or {"threshold": float(max(cands)), "false_alarms_per_min": None, "warned_0_5s": None,
-                    "warned_1s": None, "note": f"no candidate reaches <= {max_per_min} false alarms per minute"}
+    # none meets the budget: the highest candidate (the fewest alarms), with what it does score
+    return {"threshold": float(max(cands)), "false_alarms_per_min": s and s["false_alarms_per_min"],
+            "warned_0_5s": s and s["warned_0_5s"], "warned_1s": s and s["warned_1s"],
+            "note": f"no candidate reaches <= {max_per_min} false alarms per minute"}

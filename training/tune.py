@@ -276,8 +276,11 @@ def train_main(a):
                    "chosen_on": "time-blocked validation rows of the training conditions"}
         val = episodes.score(val_rows.y, val_rows.y, model.predict_proba(b_val, val_rows.X)[:, 1] >= trigger["threshold"],
                              val_rows.t, val_rows.group(), 1.0 / cfg["rows"]["train_rate"])
-        shown = (f"threshold {trigger['threshold']:g} (validation: {trigger['false_alarms_per_min'] or float('nan'):.3f} "
-                 f"false alarms/min, warned >= 0.5 s {trigger['warned_0_5s'] or 0:.2f})")
+        fa = trigger["false_alarms_per_min"]
+        shown = (f"threshold {trigger['threshold']:g} (validation: "
+                 + ("n/a" if fa is None else f"{fa:.3f}") + f" false alarms/min, warned >= 0.5 s "
+                 + ("n/a" if trigger["warned_0_5s"] is None else f"{trigger['warned_0_5s']:.2f}") + ")"
+                 + (f"; {trigger['note']}: the highest candidate is used" if "note" in trigger else ""))
     booster = model.fit(train_rows.X, y, hyper, cfg, seed=a.seed, weights=weights, n_classes=n_classes)
     plant = config.plant_params()
     name = a.name or cfg["models"][f"{a.kind}_{settings.variant}"]

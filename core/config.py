@@ -82,13 +82,25 @@ def model_path(name_or_path: str | os.PathLike | None = None) -> Path:
 
 
 def shown(path) -> str:
-    """A path as reports print it: relative to the current directory when inside it (no machine's
-    home folder in reports)."""
+    """A path as reports and recordings print it: relative to the current directory when inside it,
+    "<packaged>/models/NAME" for a shipped file (no machine's home folder or site-packages in them),
+    else as given."""
     p = Path(path)
     try:
         return str(p.resolve().relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(path)
+    except (ValueError, OSError):
+        pass
+    for kind, where in (("models", packaged_models_dir), ("configs", packaged_configs_dir)):
+        try:
+            return f"<packaged>/{kind}/{p.resolve().relative_to(where().resolve())}"
+        except (ValueError, OSError):
+            continue
+    return str(path)
+
+
+def file_digest(path) -> str:
+    """sha256 of a file's bytes, 16 hex digits (which model a recording or report used)."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
 
 
 def digest(obj) -> str:

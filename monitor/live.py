@@ -165,7 +165,13 @@ class Monitor:
             return
         log.warning("%s: plant stream %d ended (%s): thruster reset, waiting for a stream", self.name, self.plant_sid, why)
         self.counts["stream_ends"] += 1
+        seq = self._last_proc[0]
         self._reset_stream(None, time.monotonic_ns())
+        if self.recorder is not None:    # after the reset's flush, so it is the stream's last row
+            wall = time.time_ns()
+            self._event(seq, seq / self.rate, f"plant stream ended ({why}): thruster reset, drive mode normal, "
+                                              f"waiting for a stream", "WARN", wall=wall)
+            self.recorder.log_states(self._key("lanes/mode"), seq, seq / self.rate, ["normal"], wall_ns=wall)
 
     def tick(self, now: int) -> None:
         if self.plant_sid is not None and now - self.last_msg_ns > self.silence_ns:
@@ -500,10 +506,16 @@ class Monitor:
             tb["beta_T"].append(np.asarray(beta, float)[keep])
             if sum(x.size for x in tb["seq"]) >= 10 * LOG_BATCH:
                 self._flush_truth()
-        full = np.concatenate(([prev if prev >= 0 else 0], lv)).astype(np.int8)
+        # previous level unknown (the stream's first truth): no transition into the first sample, which
+        # only starts the lane (and says so when the stream starts ventilated)
+        full = np.concatenate(([prev if prev >= 0 else lv[0]], lv)).astype(np.int8)
         idx = np.flatnonzero(full[1:] != full[:-1])
-        if prev < 0 and lv[0] != 1 and (not idx.size or idx[0] != 0):
-            idx = np.concatenate(([0], idx))      # the stream's first known true state, for the lane
+        if prev < 0:
+            if lv[0] != 1 and (not idx.size or idx[0] != 0):
+                idx = np.concatenate(([0], idx))      # the stream's first known true state, for the lane
+            if lv[0] != 0:
+                self._event(a, ts[0], f"stream starts ventilated (true level {int(lv[0])}, beta_T {float(beta[0]):.3f})",
+                            "WARN" if lv[0] == 2 else "INFO")
         ev_seq, ev_t, ev_text, ev_level, lane_seq, lane_t, lane_st = [], [], [], [], [], [], []
         for q in idx.tolist():
             old, new = int(full[q]), int(full[q + 1])
@@ -607,7 +619,7 @@ class Monitor:
             self._bad_logged = {k: self.counts[k] for k in BAD}
             return
         self._bad_logged = {k: self.counts[k] for k in BAD}
-        seq = max(self.newest, 0)
+        seq = max(self.newest, self._last_proc[0], 0)     # a reset stream has newest -1: its last sample then
         self.recorder.log_rows(seq, seq / self.rate, {self._key(f"input/bad/{k}"): float(v) for k, v in new.items()},
                                wall_ns=time.time_ns())
 
@@ -711,7 +723,6 @@ def recording_properties(a, mon: "Monitor", names, sid) -> dict:
     import rerun
     import xgboost
 
-    from monitor.recording import relpath
     from core import __version__
     man = mon.manifest or {}
     run_props = dict(getattr(a, "recording_property", None) or [])
@@ -719,11 +730,12 @@ def recording_properties(a, mon: "Monitor", names, sid) -> dict:
                       "recorded_every_k_samples": mon.log_every, "sample_rate_hz": mon.rate,
                       "monitor_incarnation": sid, "host": socket.gethostname(),
                       "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})
-    model = {"path": relpath(mon.model_path), "name": man.get("name") or Path(mon.model_path).stem,
+    model = {"path": config.shown(mon.model_path), "sha256": config.file_digest(mon.model_path),
+             "name": man.get("name") or Path(mon.model_path).stem,
              "variant": mon.settings.variant, "kind": man.get("model_kind", "states"),
              "features": ",".join(mon.settings.feature_names)}
     if a.strategy == "horizon" and getattr(a, "trigger_model", None):
-        model["trigger"] = relpath(a.trigger_model)
+        model["trigger"] = config.shown(a.trigger_model)
     software = {"propvent": __version__, "rerun_sdk": rerun.__version__, "python": platform.python_version(),
                 "xgboost": xgboost.__version__, "numpy": np.__version__, "platform": sys.platform}
     return {"run": run_props, "model": model, "software": software}
@@ -930,8 +942,7 @@ def run(a) -> dict:
             s.undeclare()
         session.close()
         if rec is not None:
-            from monitor.recording import relpath
-            where = relpath(rec.target) if a.rerun else None
+            where = config.shown(rec.target) if a.rerun else None
             for m, s in zip(mons, summaries_of(summary, names)):
                 m.log_final(s, where)
             rec.set_property("summary", {

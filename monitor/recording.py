@@ -837,16 +837,6 @@ def glob_escape(text: str) -> str:
     return re.sub(r"([*?\[])", r"[\1]", text)
 
 
-def relpath(path) -> str:
-    """A path as the reader would type it here: relative to the working directory when it is
-    inside it, else as given."""
-    p = Path(path)
-    try:
-        return str(p.resolve().relative_to(Path.cwd().resolve()))
-    except (ValueError, OSError):
-        return str(p)
-
-
 _WEB_URL = re.compile(r"Hosting a web-viewer at (\S+) - connect at (\S+)")
 
 
@@ -858,8 +848,11 @@ def serve_web(files, bind: str, web_port: int, grpc_port: int, memory_limit: str
         "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), "--port", str(grpc_port),
         "--server-memory-limit", memory_limit]
     try:
+        # the child's SIGINT back to default: a shell starts background jobs with SIGINT ignored, and
+        # the viewer would inherit that and never stop on our forwarded Ctrl-C
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                text=True, errors="replace")
+                                text=True, errors="replace",
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     except OSError as e:
         print(f"propvent review: error: cannot start the web viewer ({' '.join(cmd)}): {e}", file=err)
         return 1
@@ -879,10 +872,11 @@ def serve_web(files, bind: str, web_port: int, grpc_port: int, memory_limit: str
         found.set()
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
-    stop = {"sig": False}
+    stop = {"sig": False, "at": None}
 
     def on_signal(*_):
         stop["sig"] = True
+        stop["at"] = stop["at"] or time.monotonic()
         if proc.poll() is None:
             proc.send_signal(signal.SIGINT)
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -907,7 +901,12 @@ def serve_web(files, bind: str, web_port: int, grpc_port: int, memory_limit: str
             try:
                 proc.wait(timeout=0.5)
             except subprocess.TimeoutExpired:
-                pass
+                if stop["at"] is not None and time.monotonic() - stop["at"] > 3.0:
+                    proc.terminate()      # did not stop on SIGINT within 3 s: SIGTERM (then SIGKILL below)
+                    try:
+                        proc.wait(timeout=3.0)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
         return 0 if stop["sig"] or proc.returncode == 0 else 1
     finally:
         for s, h in old.items():
@@ -935,9 +934,13 @@ def cmd_review(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         if s is None:
             return 2
-        print(format_summary(s, max_events=getattr(args, "max_events", 0) or 0))
-        if len(files) > 1:
-            print(f"{len(s['files'])} of {len(files)} segments read")
+        try:
+            print(format_summary(s, max_events=getattr(args, "max_events", 0) or 0))
+            if len(files) > 1:
+                print(f"{len(s['files'])} of {len(files)} segments read")
+            sys.stdout.flush()
+        except BrokenPipeError:      # `... --summary | head`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if getattr(args, "web", False):
         return serve_web(files, args.bind, args.web_port, args.grpc_port, args.server_memory_limit)

@@ -144,8 +144,9 @@ def _summary(y, p) -> dict | None:
 class Context:
     """Rows of the seas evaluated, the verification conditions and the training rows."""
 
-    def __init__(self, seas, data_root, nthread, cfg=None):
+    def __init__(self, seas, data_root, nthread, cfg=None, weights: str = "none"):
         self.cfg = cfg or data.training_config()
+        self.weights = weights    # the class weighting the tuned configurations were scored with
         self.seas = tuple(seas)
         self.rows, self.info = data.load_rows(self.seas, cfg=self.cfg, data_root=data_root)
         self.verif = data.held_out_conditions(self.info, self.cfg)
@@ -155,7 +156,7 @@ class Context:
         self.nthread = nthread
 
     def fit(self, X, y, hyper, seed):
-        return model.fit(X, y, hyper, self.cfg, seed=int(seed), nthread=self.nthread)
+        return model.fit(X, y, hyper, self.cfg, seed=int(seed), nthread=self.nthread, weights=self.weights)
 
 
 def load_tuning(path) -> dict | None:
@@ -477,7 +478,8 @@ def write_markdown(R: dict, path: Path):
     add("Labels 1..4 treated as numbers, as the paper does (MAPE in %; the paper prints MAPE as a fraction, "
         "e.g. 0.045, shown here as 4.5 %). *Algorithm X* = XGBoost refitted on all training rows "
         f"(training conditions, seas {', '.join(R['seas'])}) with the configuration of X's run with the lowest "
-        "validation fitness over its seeds; verification data chose nothing. Accuracy added for reading.\n")
+        "validation fitness over its seeds, and the class weighting the tuning scored every configuration with "
+        f"({R.get('refit_class_weighting', 'none')}); verification data chose nothing. Accuracy added for reading.\n")
     for sea in R["table3"]:
         for cat in ("1", "2"):
             rows = []
@@ -800,9 +802,11 @@ def report_main(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"evaluate: loading rows of {', '.join(seas)} seas", flush=True)
-    ctx = Context(seas, a.data_root, nthread)
-    warnings = []
     tuning = load_tuning(a.tuning)
+    # a refit is the tuned configuration: its hyperparameters with the class weighting they were tuned for
+    weights = ((tuning or {}).get("class_weighting") or {}).get("chosen", "none")
+    ctx = Context(seas, a.data_root, nthread, weights=weights)
+    warnings = []
     if tuning is not None and sorted(tuning.get("verification_conditions", ctx.verif)) != sorted(ctx.verif):
         raise ValueError(f"{a.tuning} held out verification conditions {tuning.get('verification_conditions')} "
                          f"but these data give {ctx.verif}: its tuned configurations may have seen our verification "
@@ -855,7 +859,7 @@ def report_main(a) -> int:
     R = {"kind": "propvent-evaluation", "command": _command(a),
          "created": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
          "host": f"{platform.node()}, {os.cpu_count()} cores, nthread {nthread}",
-         "seas": list(seas), "verification_conditions": ctx.verif,
+         "seas": list(seas), "verification_conditions": ctx.verif, "refit_class_weighting": weights,
          "paper_verification": ctx.cfg["splits"]["paper_verification"], "categories": ctx.info["categories"],
          "datasets": ctx.info["datasets"], "row_rate": ctx.cfg["rows"]["train_rate"],
          "rows": {"all": len(ctx.rows), "training": len(ctx.train), "verification": len(ctx.ver)},

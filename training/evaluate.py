@@ -686,7 +686,7 @@ def write_markdown(R: dict, path: Path):
             f"seas; hyperparameters and class weighting of the shipped model ({HO['class_weighting']}); the horizon "
             f"trigger's threshold chosen per fold on an inner time-blocked validation of the training folds "
             f"(false-alarm budget {R['targets']['episodes']['false_alarms_per_min']}/min); scores pooled over the held-out "
-            f"rows from {HO['scored_from_s']:g} s into each stream ({HO['wall_s']:.0f} s). Warning: predicted state 2 or 3 "
+            f"rows from {HO['scored_from_s']:g} s into each stream (this section ran {HO['wall_s']:.0f} s). Warning: predicted state 2 or 3 "
             f"(4-state rule) or p(full within H) >= threshold (trigger). Lead: time from the start of a warning that "
             f"stands until full ventilation begins (training/episodes.py).\n")
         rows = []

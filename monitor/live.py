@@ -96,7 +96,7 @@ class Monitor:
         self.silence_ns = int(float(mcfg["stream_silence"]) * 1e9)
         self.resend_ns = int(float(mcfg["resend_after"]) * 1e9)
         self.bad_log_limit = int(mcfg["bad_log_limit"])
-        self.log_every = max(1, int(log_every if log_every is not None else mcfg.get("recording_decimate", 1)))
+        self.log_every = max(1, int(log_every if log_every is not None else mcfg["recording_decimate"]))
         self.counts = {"samples": 0, "messages": 0, "lost": 0, "gaps": 0, **dict.fromkeys(BAD, 0), "streams": 0,
                        "stream_ends": 0, "commands": 0, "resends": 0, "truth_messages": 0, "truth_early": 0}
         self.stage_ns = dict.fromkeys(STAGES, 0)
@@ -535,17 +535,13 @@ class Monitor:
             ev_level.append("WARN" if new == 2 else "INFO")
         if ev_seq:
             self.recorder.log_events(self._key("events"), ev_seq, ev_t, ev_text, ev_level, wall_ns=self._wall(ev_seq))
-        self._truth_lane_rows(lane_seq, lane_t, lane_st)
-
-    def _truth_lane_rows(self, seqs, ts, states) -> None:
-        rows = [(s, t, st) for s, t, st in zip(seqs, ts, states)]
-        if rows:
-            self.recorder.log_states(self._key("lanes/truth"), [r[0] for r in rows], [r[1] for r in rows],
-                                     [r[2] for r in rows], wall_ns=self._wall([r[0] for r in rows]))
+        if lane_seq:
+            self.recorder.log_states(self._key("lanes/truth"), lane_seq, lane_t, lane_st, wall_ns=self._wall(lane_seq))
 
     def _log_resolve(self, a, b, st, a0, b0, hi) -> None:
         """A resolve entry: partial samples a0..b0 (held: a..b) turned out state st (2: full followed, 4: not)."""
-        seqs = np.arange(a - a % self.log_every + (self.log_every if a % self.log_every else 0), b + 1, self.log_every)
+        k = self.log_every
+        seqs = np.arange(-(-a // k) * k, b + 1, k)     # the recorded samples (multiples of k) in a..b
         if seqs.size:
             rb = self._rbuf
             rb["seq"].append(seqs)
@@ -801,23 +797,22 @@ def run(a) -> dict:
     session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
     sid = wire.new_id()
     try:
+        log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
         mons = [Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, sid=sid, name=names[0],
-                        trigger=trigger)]
+                        trigger=trigger, log_every=log_every)]
         mons += [Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, classifier=mons[0].classifier,
-                         sid=sid, name=n, trigger=trigger) for n in names[1:]]
+                         sid=sid, name=n, trigger=trigger, log_every=log_every) for n in names[1:]]
     except BaseException:
         session.close()
         raise
     roots = [f"{a.vessel}/{n}" for n in names]
-    decim = getattr(a, "rerun_decimate", None) or int(mcfg["recording_decimate"])
     props = dict(getattr(a, "recording_property", None) or [])
     rec_name = " ".join([f"{a.vessel} {','.join(names)}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
     rec = _recorder(a, float(mcfg["recording_segment"]), roots, rec_name)
     if rec is not None:
         for name, values in recording_properties(a, mons[0], names, sid).items():
-            rec.set_property(name, {**values, "recorded_every_k_samples": decim} if name == "run" else values)
+            rec.set_property(name, values)
         for m, root in zip(mons, roots):
-            m.log_every = decim
             m.attach_recorder(rec, root)
     hb_pubs = []
     for k, key in enumerate(keys):

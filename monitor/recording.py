@@ -644,18 +644,13 @@ def summarize(path: str | os.PathLike) -> dict:
                                "wall_time": col["wall_time"][i], "entity": ep, "thruster": _thruster_of(ep),
                                "level": _first(levels[i]) or "", "text": " ".join(texts[i] or [])})
 
-    seq = sim = wall = None
+    span = dict.fromkeys(TIMELINES)      # each timeline's range over every entity
     for e in entities.values():
         e["components"] = sorted(e["components"])
         e["static"] = sorted(e["static"])
-        for k in ("seq", "sim_time", "wall_time"):
+        for k in TIMELINES:
             if e[k] is not None:
-                if k == "seq":
-                    seq = widen(seq, *e[k])
-                elif k == "sim_time":
-                    sim = widen(sim, *e[k])
-                else:
-                    wall = widen(wall, *e[k])
+                span[k] = widen(span[k], *e[k])
     rec_props = props.pop("recording", {})
     return {
         "path": str(path),
@@ -665,9 +660,7 @@ def summarize(path: str | os.PathLike) -> dict:
         "name": rec_props.get("name"),
         "num_chunks": num_chunks,
         "total_rows": sum(e["rows"] for e in entities.values()),
-        "seq": seq,
-        "sim_time": sim,
-        "wall_time": wall,
+        **span,
         "timelines": [t for t in TIMELINES if t in timelines],
         "properties": dict(sorted(props.items())),
         "entities": dict(sorted(entities.items())),
@@ -721,14 +714,14 @@ def summarize_files(files) -> dict:
             m["components"] = sorted(set(m["components"]) | set(e["components"]))
             m["static"] = sorted(set(m["static"]) | set(e["static"]))
             m["names"] = e["names"] or m["names"]
-            for k in ("seq", "sim_time", "wall_time"):
+            for k in TIMELINES:
                 m[k] = widen(m[k], e[k])
         for name, d in p["properties"].items():
             props.setdefault(name, {}).update(d)
         events += p["events"]
         tl.update(p["timelines"])
-        for k in ("seq", "sim_time", "wall_time"):
-            out[k] = widen(out[k], p[k]) if p is not parts[0] else p[k]
+        for k in TIMELINES:
+            out[k] = widen(out[k], p[k])     # out starts as parts[0]: widening it by itself changes nothing
         out["name"] = out["name"] or p["name"]
     out["entities"] = dict(sorted(ents.items()))
     out["properties"] = dict(sorted(props.items()))

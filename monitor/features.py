@@ -24,8 +24,6 @@ Physics (SI; sign conventions: z up, torque and speed positive ahead):
 from __future__ import annotations
 
 import math
-from collections import deque
-
 import numpy as np
 
 from monitor.pipeline import Stage
@@ -164,45 +162,102 @@ class EpisodeClock(Stage):
             s[1] = beta
         return s[0] * self.dt, 1.0 - s[1]
 
+    def block(self, rows, B):
+        """Rows that neither start nor end an episode in the block (the common case) in numpy: outside
+        one, zeros; inside one, the count goes on and the lowest value is a running minimum (the same
+        comparisons and the same products as `step`). Rows with a start or an end: `step` per sample."""
+        m, n = B.shape
+        T, D = np.zeros((m, n)), np.zeros((m, n))
+        starts = (B < self.on).any(axis=1).tolist()
+        ends = (B > self.off).any(axis=1).tolist()
+        for i, k in enumerate(rows.tolist()):
+            s = self.state[k]
+            if s is None and not starts[i]:
+                continue
+            if s is not None and not ends[i]:
+                low = np.minimum.accumulate(np.concatenate(([s[1]], B[i])))[1:]
+                T[i] = np.arange(s[0] + 1, s[0] + n + 1) * self.dt
+                D[i] = 1.0 - low
+                s[0] += n
+                s[1] = float(low[-1])
+                continue
+            for j, beta in enumerate(B[i].tolist()):
+                T[i, j], D[i, j] = self.step(k, beta)
+        return T, D
+
 
 class Lags(Stage):
     """(x1, x2, ...) -> each signal `lag` seconds ago, for every lag (signal-major order). Before a
-    stream has lasted that long, its first value (the history starts full of it)."""
+    stream has lasted that long, its first value (the history starts full of it).
+
+    The history is one ring per thruster and signal in a numpy array (K, signals, size); `step` reads
+    and writes it through a memoryview (Python floats, no numpy scalars), `block` by fancy indexing, so
+    a block costs O(n x lags) whatever the length of the history."""
 
     def __init__(self, K: int, signals, lags, rate: float):
         outs = [f"{s}_lag{lag:g}" for s in signals for lag in lags]
         super().__init__(K, tuple(signals), outs)
         self.steps = [max(1, int(round(lag * rate))) for lag in lags]
         self.size = max(self.steps)
-        self.hist: list[list[deque] | None] = [None] * self.K    # per thruster, per signal: the last `size` values
+        self.S = len(self.inputs)
+        self.ring = np.zeros((self.K, self.S, self.size))
+        self._mv = memoryview(self.ring.reshape(-1))
+        self.pos = [0] * self.K            # per thruster: where the next value goes (the oldest one is there)
+        self.started = [False] * self.K
+
+    def __getstate__(self):                # a memoryview does not pickle or copy: rebuilt from the ring
+        d = dict(self.__dict__)
+        del d["_mv"]
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._mv = memoryview(self.ring.reshape(-1))
 
     def reset(self, k):
-        self.hist[k] = None
+        self.started[k] = False
+
+    def _start(self, k, x):
+        self.ring[k] = np.asarray(x, float)[:, None]
+        self.pos[k] = 0
+        self.started[k] = True
 
     def step(self, k, *x):
-        h = self.hist[k]
-        if h is None:
-            h = self.hist[k] = [deque([v] * self.size, maxlen=self.size) for v in x]
+        if not self.started[k]:
+            self._start(k, x)
+        mv, size, p = self._mv, self.size, self.pos[k]
         out = []
-        for d, v in zip(h, x):
-            out += [d[-s] for s in self.steps]       # d[-1] is the previous sample: lag of 1 sample
-            d.append(v)
+        base = k * self.S * size
+        for v in x:
+            out += [mv[base + (p - s) % size] for s in self.steps]   # p - 1 is the previous sample: lag of 1 sample
+            mv[base + p] = v
+            base += size
+        self.pos[k] = (p + 1) % size
         return tuple(out)
 
     def block(self, rows, *X):
         m, n = X[0].shape
         rl = rows.tolist()
-        outs, fulls = [], []
-        for j, x in enumerate(X):
-            past = np.empty((m, self.size))
-            for i, k in enumerate(rl):
-                h = self.hist[k]
-                past[i] = list(h[j]) if h is not None else x[i, 0]
-            full = np.concatenate([past, x], axis=1)          # (m, size + n): oldest first
-            outs += [full[:, self.size - s:self.size - s + n] for s in self.steps]
-            fulls.append(full[:, -self.size:])
         for i, k in enumerate(rl):
-            self.hist[k] = [deque(f[i].tolist(), maxlen=self.size) for f in fulls]
+            if not self.started[k]:
+                self._start(k, [x[i, 0] for x in X])
+        size = self.size
+        P = np.array([self.pos[k] for k in rl], np.int64)[:, None]
+        R = rows[:, None]
+        outs = []
+        for j, x in enumerate(X):                 # every read before any write
+            for s in self.steps:
+                o = np.empty((m, n))
+                h = min(s, n)                     # the first h samples reach back into the ring
+                o[:, :h] = self.ring[R, j, (P + np.arange(-s, h - s)) % size]
+                o[:, h:] = x[:, :n - h]
+                outs.append(o)
+        w = min(n, size)
+        at = (P + np.arange(n - w, n)) % size
+        for j, x in enumerate(X):
+            self.ring[R, j, at] = x[:, n - w:]
+        for k, p in zip(rl, ((P[:, 0] + n) % size).tolist()):
+            self.pos[k] = p
         return tuple(outs)
 
 

@@ -66,6 +66,16 @@ def key(prefix: str, vessel: str, thruster: str, topic: str) -> str:
     return f"{prefix}/{vessel}/{thruster}/{topic}"
 
 
+MAX_NAME = 64      # characters of a thruster name
+
+
+def valid_thruster_name(name: str) -> bool:
+    """A thruster name is one key-expression chunk: 1-64 printable characters without '/', wildcards
+    ('*', '$', '?', '#') or spaces (names come from the command line and, with --match, from the network)."""
+    return (0 < len(name) <= MAX_NAME and name.isprintable()
+            and not any(ch in name for ch in "/*$?# "))
+
+
 def thruster_names(thruster: str, k: int) -> list[str]:
     """Thrusters served by one process: `thruster` alone, or <name>1..<name>K (pod1, pod2, ...)."""
     return [thruster] if k == 1 else [f"{thruster.rstrip('0123456789')}{i + 1}" for i in range(k)]

@@ -47,7 +47,7 @@ from core.constants import FULL, MODES, STATE_SHORT, state_known_at_once
 from core.series import Histogram
 from monitor.classifier import Classifier
 from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
-from monitor.pipeline import FeaturePipeline, PipelineSettings
+from monitor.pipeline import PipelineBank, PipelineSettings
 from monitor.strategy import make_strategy
 from core import config, net, wire
 
@@ -71,18 +71,27 @@ class Monitor:
     def __init__(self, model_path, strategy="predict", recorder=None, settings: PipelineSettings | None = None,
                  publish_cmd=None, publish_state=None, decimate_state=10, classifier: Classifier | None = None,
                  sid: int | None = None, name: str = "", trigger=None, entity: str | None = None,
-                 log_every: int | None = None):
+                 log_every: int | None = None, bank: PipelineBank | None = None, row: int = 0):
         """classifier: one already built from the same model (the monitors of one process share it:
         it is stateless between calls), else built here. sid: the monitor incarnation's id (one per
         process, in every command, state and heartbeat). settings: the pipeline's (default: the
         configured settings of the model's own feature set; a model trained with others is refused).
         trigger: (Classifier, threshold) of the horizon strategy (monitor.model_file.load_trigger).
         entity: this thruster's root in the recording ("fantasy/pod1"; default: name). log_every: record every
-        k-th sample of the dense series (default configs/runtime.toml [monitor] recording_decimate)."""
+        k-th sample of the dense series (default configs/runtime.toml [monitor] recording_decimate).
+        bank, row: the feature pipeline this thruster's filters live in, as its row `row` (the thrusters
+        of one process share one bank, so `features_of` runs their messages as one block); default a
+        bank of its own."""
         booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
         self.settings = settings or settings_for(self.manifest)
         self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
         self.classifier = classifier or Classifier(booster)
+        if bank is not None and bank.settings != self.settings:
+            raise ValueError(f"{name}: the pipeline bank was built with other settings than the model's")
+        self.bank = bank if bank is not None else PipelineBank(self.settings, 1)
+        self.row = int(row)
+        if not 0 <= self.row < self.bank.K:
+            raise ValueError(f"{name}: row {row} is not in a bank of {self.bank.K} thrusters")
         self.trigger = trigger
         self.strategy_name = strategy
         self.recorder = None
@@ -128,10 +137,10 @@ class Monitor:
         self.entity = name if entity is None else entity
         self._warned = 0
         self._bad_logged = dict.fromkeys(BAD, 0)     # counts already written to Rerun
-        # fresh filters and strategy, designed once (the Kalman design takes ~100 ms): a stream reset
-        # copies them, so the loop never stalls (a stall would silence the heartbeat)
-        self._fresh = (FeaturePipeline(self.settings), make_strategy(self.strategy_name, settings=self.settings,
-                                                                     trigger=trigger))
+        # a fresh strategy, made once: a stream reset copies it and resets this thruster's row of the bank
+        # (the filters were designed once, with the bank), so the loop never stalls (a stall would
+        # silence the heartbeat)
+        self._fresh = make_strategy(self.strategy_name, settings=self.settings, trigger=trigger)
         self._reset_stream(None)
         if recorder is not None:
             self.attach_recorder(recorder)
@@ -143,7 +152,8 @@ class Monitor:
             self.flush_log()
             self.close_episode()
             self._judge_episodes(final=True)
-        self.pipeline, self.strategy = copy.deepcopy(self._fresh)
+        self.bank.reset(self.row)
+        self.strategy = copy.deepcopy(self._fresh)
         self.mode = "normal"
         self.plant_sid = sid
         self.newest = -1
@@ -186,6 +196,14 @@ class Monitor:
                         " (further ones are only counted)" if self._warned == self.bad_log_limit else "")
 
     def process(self, payload: bytes, recv_ns: int | None = None) -> None:
+        """One motor message: checked, then its samples through features, classifier and strategy."""
+        m = self.accept(payload, recv_ns)
+        if m is not None:
+            self.decide(m, *self.features(m))
+
+    def accept(self, payload: bytes, recv_ns: int | None = None) -> wire.Motor | None:
+        """Decode and check one motor message (counted and skipped when bad: None); a new plant stream
+        resets the thruster. The accepted message's samples still need `features` and `decide`."""
         t0 = time.perf_counter_ns()
         self.counts["messages"] += 1
         try:
@@ -221,9 +239,8 @@ class Monitor:
                 self.counts["lost"] += gap
                 self._clear(self.newest + 1, first - 1)
         self.newest, self.newest_ns, self.last_msg_ns = last, now, now
-        t1 = time.perf_counter_ns()
-        self.stage_ns["decode"] += t1 - t0
-        self._samples(m)
+        self.stage_ns["decode"] += time.perf_counter_ns() - t0
+        return m
 
     def _clear(self, a: int, b: int) -> None:
         """Forget ring entries of seqs a..b (lost samples), at most H of them."""
@@ -237,34 +254,40 @@ class Monitor:
         self.truth[idx] = 0
         self.level[idx] = -1
 
-    def _samples(self, m: wire.Motor) -> None:
-        """The samples of one accepted message: features and classes for the whole message at once
-        (one sample: the per-sample path, plain floats; a batch: the pipeline's block path and one
-        classifier call, bit-for-bit the same features, monitor/pipeline.py), then strategy, commands
-        and logging sample by sample in order, so a command leaves as soon as its sample is decided."""
-        pipeline, clf, strat, H = self.pipeline, self.classifier, self.strategy, self.H
-        pred_a, truth_a, level_a, now_ns, lat = self._pred_a, self._truth_a, self._level_a, time.monotonic_ns, self._lat
-        dt = m.period_ns * 1e-9
-        rec = self.recorder is not None
+    def features(self, m: wire.Motor):
+        """(features, raw RMS, class probabilities) per sample of one accepted message, as lists: one
+        sample on the per-sample path (plain floats), a batch on the bank's block path with one
+        classifier call (bit-for-bit the same features, monitor/pipeline.py). `features_of` does the
+        same for the messages of many thrusters at once."""
+        bank, clf = self.bank, self.classifier
         ta = time.perf_counter_ns()
         if m.n == 1:
             a, b, c, w = m.rows[0]
-            FS = [pipeline.update((a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)]
-            RMS = (pipeline.last_rms,)
+            FS = [bank.update(self.row, (a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)]
+            RMS = (bank.last_value("i_rms_raw"),)
             tb = time.perf_counter_ns()
             PS = [clf.predict_proba_one(FS[0])]
         else:
             X = m.array()
-            out = pipeline.update_block(X[:, :3], X[:, 3], np.full(m.n, 1.0 if m.mode == "adverse" else 0.0),
-                                        extra=("i_rms_raw",),
-                                        acc_z=None if m.mru is None else np.array([r[0] for r in m.mru]))
+            out = bank.update_block(X[None, :, :3], X[None, :, 3], np.full((1, m.n), 1.0 if m.mode == "adverse" else 0.0),
+                                    rows=(self.row,), extra=("i_rms_raw",),
+                                    acc_z=None if m.mru is None else np.array([[r[0] for r in m.mru]]))[0]
             FS, RMS = out[:, :-1].tolist(), out[:, -1].tolist()
             tb = time.perf_counter_ns()
             PS = clf.predict_proba(out[:, :-1]).tolist()
-        tc = time.perf_counter_ns()
+        self.stage_ns["features"] += tb - ta
+        self.stage_ns["classifier"] += time.perf_counter_ns() - tb
+        return FS, RMS, PS
+
+    def decide(self, m: wire.Motor, FS, RMS, PS) -> None:
+        """The samples of one accepted message, in order, from their features and class probabilities:
+        strategy, commands (sent as soon as a sample decides one), state publishing, accuracy rings,
+        latency and logging."""
+        strat, H = self.strategy, self.H
+        pred_a, truth_a, level_a, now_ns, lat = self._pred_a, self._truth_a, self._level_a, time.monotonic_ns, self._lat
+        dt = m.period_ns * 1e-9
+        rec = self.recorder is not None
         sn = self.stage_ns
-        sn["features"] += tb - ta
-        sn["classifier"] += tc - tb
         for j, (a, b, c, w) in enumerate(m.rows):
             seq = m.seq + j
             feats, p = FS[j], PS[j]
@@ -647,14 +670,90 @@ class Monitor:
         }
 
 
+def features_of(mons: list, msgs: list) -> list:
+    """`Monitor.features` for accepted messages of distinct thrusters of one bank at once: messages of
+    the same length go through the bank as one block (rows: their thrusters) and the classifier as one
+    matrix; a lone message takes its monitor's own path. -> (FS, RMS, PS) per message, in order. The
+    block's time is shared out equally among its messages."""
+    out = [None] * len(msgs)
+    groups: dict = {}
+    for i, (mon, m) in enumerate(zip(mons, msgs)):
+        groups.setdefault((m.n, m.mru is not None), []).append(i)
+    for (n, mru), idx in groups.items():
+        if len(idx) == 1:
+            out[idx[0]] = mons[idx[0]].features(msgs[idx[0]])
+            continue
+        ta = time.perf_counter_ns()
+        first = mons[idx[0]]
+        bank, clf = first.bank, first.classifier
+        X = np.array([msgs[i].rows for i in idx])                        # (g, n, 4)
+        mode = np.array([[1.0 if msgs[i].mode == "adverse" else 0.0] for i in idx]).repeat(n, axis=1)
+        acc = np.array([[r[0] for r in msgs[i].mru] for i in idx]) if mru else None
+        F = bank.update_block(X[:, :, :3], X[:, :, 3], mode, rows=[mons[i].row for i in idx], extra=("i_rms_raw",),
+                              acc_z=acc)
+        g, _, nf = F.shape
+        tb = time.perf_counter_ns()
+        P = clf.predict_proba(F[:, :, :-1].reshape(g * n, nf - 1)).reshape(g, n, -1).tolist()
+        tc = time.perf_counter_ns()
+        FS, RMS = F[:, :, :-1].tolist(), F[:, :, -1].tolist()
+        for j, i in enumerate(idx):
+            out[i] = (FS[j], RMS[j], P[j])
+            mons[i].stage_ns["features"] += (tb - ta) // g
+            mons[i].stage_ns["classifier"] += (tc - tb) // g
+    return out
+
+
+def handle_items(mons: list, items, failed) -> None:
+    """What one wake-up brought, every thruster's, as (kind 0 motor / 1 truth, thruster, payload):
+    motor messages checked in arrival order and their samples run as one block per pass (a thruster's
+    next message starts the next pass: its filters must see its messages in order), then the truth
+    messages. failed(thrusters, exception) counts and logs what raised; the others go on."""
+    batch: dict = {}        # thruster -> accepted Motor of this pass
+    truths = []
+
+    def flush():
+        ks, msgs = list(batch), list(batch.values())
+        batch.clear()
+        try:
+            results = features_of([mons[k] for k in ks], msgs)
+        except Exception as e:
+            return failed(ks, e)
+        for k, m, r in zip(ks, msgs, results):
+            try:
+                mons[k].decide(m, *r)
+            except Exception as e:
+                failed([k], e)
+    for kind, k, payload in items:
+        if kind != 0:
+            truths.append((k, payload))
+            continue
+        if k in batch:
+            flush()
+        try:
+            m = mons[k].accept(payload)
+        except Exception as e:
+            failed([k], e)
+            continue
+        if m is not None:
+            batch[k] = m
+    if batch:
+        flush()
+    for k, payload in truths:
+        try:
+            mons[k].on_truth(payload)
+        except Exception as e:
+            failed([k], e)
+
+
 class CallbackInbox:
-    """receive = "block": Zenoh callbacks only queue (kind, k, bytes); `get` waits up to `wait` s."""
+    """receive = "block": Zenoh callbacks only queue (kind, key, bytes); `get` waits up to `wait` s.
+    routes: (key expression, kind) per subscriber."""
 
     def __init__(self, session, routes, wait=0.02):
         self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.wait = wait
-        self.subscribers = [session.declare_subscriber(key, lambda s, kind=kind, k=k: self._q.put((kind, k, s.payload.to_bytes())))
-                            for key, kind, k in routes]
+        self.subscribers = [session.declare_subscriber(
+            key, lambda s, kind=kind: self._q.put((kind, str(s.key_expr), s.payload.to_bytes()))) for key, kind in routes]
 
     def get(self):
         try:
@@ -674,18 +773,18 @@ class ChannelInbox:
 
     def __init__(self, session, routes, capacity=65536, wait=None):
         import zenoh
-        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)) for key, _, _ in routes]
-        self._polls = [(kind, k, sub.try_recv) for (_, kind, k), sub in zip(routes, self.subscribers)]
+        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)) for key, _ in routes]
+        self._polls = [(kind, sub.try_recv) for (_, kind), sub in zip(routes, self.subscribers)]
         self._next = 0
 
     def get(self):
         n = len(self._polls)
         for j in range(n):
-            kind, k, try_recv = self._polls[(self._next + j) % n]
+            kind, try_recv = self._polls[(self._next + j) % n]
             s = try_recv()
             if s is not None:
                 self._next = (self._next + j + 1) % n
-                return kind, k, s.payload.to_bytes()
+                return kind, str(s.key_expr), s.payload.to_bytes()
         return None
 
     get_nowait = get
@@ -738,6 +837,8 @@ def recording_properties(a, mon: "Monitor", names, sid) -> dict:
 
 
 def _status_line(mons, since, prev) -> str:
+    if not mons:
+        return "status: no thruster discovered yet"
     samples = sum(m.counts["samples"] for m in mons)
     rate = (samples - prev) / max(1e-9, since)
     sc = [sum(m.state_counts[s] for m in mons) for s in range(5)]
@@ -779,16 +880,20 @@ def run(a) -> dict:
     """The Zenoh loop. One Monitor per thruster, one incarnation id per process; stops on a signal,
     --duration or (if given) --idle-timeout, never because the plant or the router went away."""
     import zenoh
-    names = getattr(a, "names", None) or wire.thruster_names(a.thruster, a.thrusters)
-    keys = [{t: wire.key(a.prefix, a.vessel, n, t) for t in ("motor", "truth", "cmd", "state", "heartbeat", "alive")}
-            for n in names]
+    match = getattr(a, "match", None)
+    names = [] if match else (getattr(a, "names", None) or wire.thruster_names(a.thruster, a.thrusters))
     rt = config.load("runtime.toml")
     mcfg, wd = rt["monitor"], rt["watchdog"]
+    capacity = (getattr(a, "max_thrusters", None) or int(mcfg["max_thrusters"])) if match else len(names)
+    # one key expression per process (one subscriber per topic: per-key subscribers cost a Python thread
+    # and ~3.7 us of CPU per sample each at 40 thrusters, one wildcard ~1 us): the thruster's own key, the
+    # vessel's `*` (several thrusters; the messages of others are dropped unread), or --match's
+    chunk = match or (names[0] if len(names) == 1 else "*")
     stop = {"flag": False, "dump": False}
     decimate = config.load("strategy.toml")["switching"]["decimate_state"]
     # the model is checked before any network I/O, so a wrong model fails fast and clearly; the session
     # opens before the classifier is built, so clients can connect while a new model compiles (~10-30 s once)
-    _, manifest, _ = load_model(a.model)
+    booster, manifest, _ = load_model(a.model)
     settings = settings_for(manifest)
     trigger = None
     if a.strategy == "horizon":    # the trigger model of the same feature set, checked before any I/O too
@@ -796,41 +901,81 @@ def run(a) -> dict:
         trigger = (clf_t, thr)
     session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
     sid = wire.new_id()
+    log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
+    mons: list[Monitor] = []
+    index: dict = {}             # motor / truth key -> (kind, thruster)
+    hb_pubs, tokens = [], []
     try:
-        log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
-        mons = [Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, sid=sid, name=names[0],
-                        trigger=trigger, log_every=log_every)]
-        mons += [Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, classifier=mons[0].classifier,
-                         sid=sid, name=n, trigger=trigger, log_every=log_every) for n in names[1:]]
+        classifier = Classifier(booster)               # built once (compiled: ~10-30 s for a new model)
+        bank = PipelineBank(settings, max(1, capacity))    # every thruster's filters: one row each
     except BaseException:
         session.close()
         raise
-    roots = [f"{a.vessel}/{n}" for n in names]
     props = dict(getattr(a, "recording_property", None) or [])
-    rec_name = " ".join([f"{a.vessel} {','.join(names)}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
-    rec = _recorder(a, float(mcfg["recording_segment"]), roots, rec_name)
-    if rec is not None:
-        for name, values in recording_properties(a, mons[0], names, sid).items():
-            rec.set_property(name, values)
-        for m, root in zip(mons, roots):
-            m.attach_recorder(rec, root)
-    hb_pubs = []
-    for k, key in enumerate(keys):
-        mons[k].publish_cmd = net.publisher(session, key["cmd"], "control").put
-        mons[k].publish_state = net.publisher(session, key["state"]).put
-        hb_pubs.append(net.publisher(session, key["heartbeat"], "control"))
+    served = ",".join(names) if names else f"{chunk} (discovered)"
+    rec_name = " ".join([f"{a.vessel} {served}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
+    rec = _recorder(a, float(mcfg["recording_segment"]), [f"{a.vessel}/{n}" for n in names], rec_name)
+    ignored = {"unserved": 0, "over_capacity": 0}
+
+    def add_thruster(name: str) -> int:
+        """Serve one more thruster: its Monitor (row k of the bank), publishers and liveliness token."""
+        k = len(mons)
+        keys = {t: wire.key(a.prefix, a.vessel, name, t) for t in ("motor", "truth", "cmd", "state", "heartbeat", "alive")}
+        mon = Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, classifier=classifier, sid=sid,
+                      name=name, trigger=trigger, log_every=log_every, bank=bank, row=k)
+        mon.publish_cmd = net.publisher(session, keys["cmd"], "control").put
+        mon.publish_state = net.publisher(session, keys["state"]).put
+        if rec is not None:
+            if k == 0:
+                for prop, values in recording_properties(a, mon, names or [name], sid).items():
+                    rec.set_property(prop, values)
+            mon.attach_recorder(rec, f"{a.vessel}/{name}")
+            if match:                              # a tab for it in the viewer
+                from monitor.recording import default_blueprint
+                rec.send_blueprint(default_blueprint([f"{a.vessel}/{m.name}" for m in mons + [mon]]))
+        mons.append(mon)
+        names.append(name) if match else None
+        hb_pubs.append(net.publisher(session, keys["heartbeat"], "control"))
+        tokens.append(session.liveliness().declare_token(keys["alive"] + "/monitor"))
+        index[keys["motor"]], index[keys["truth"]] = (0, k), (1, k)
+        if match:
+            log.info("thruster %s discovered (%d of at most %d): serving it", name, k + 1, capacity)
+        return k
+
+    def thruster_of(key: str):
+        """The thruster a key belongs to; under --match a new valid name is served while there is room."""
+        if key in index:
+            return index[key]
+        if not match:
+            ignored["unserved"] += 1
+            return None
+        parts = key.rsplit("/", 2)
+        name, topic = (parts[1], parts[2]) if len(parts) == 3 else ("", "")
+        if len(mons) >= capacity or not wire.valid_thruster_name(name) or key != wire.key(a.prefix, a.vessel, name, topic):
+            if ignored["over_capacity"] == 0:
+                log.warning("%s: not served (%s); further ones are only counted", key,
+                            f"at most {capacity} thrusters (--max-thrusters)" if len(mons) >= capacity else "bad name")
+            ignored["over_capacity"] += 1
+            return None
+        add_thruster(name)
+        return index.get(key)
+
+    try:
+        for n in list(names):
+            add_thruster(n)
+    except BaseException:
+        session.close()
+        raise
     hb_period = 1.0 / float(wd["heartbeat_rate"])
-    inbox = INBOXES[a.receive](session, [(key[t], kind, k) for k, key in enumerate(keys)
+    inbox = INBOXES[a.receive](session, [(wire.key(a.prefix, a.vessel, chunk, t), kind)
                                          for kind, t in ((0, "motor"), (1, "truth"))], wait=min(0.02, hb_period / 2))
     subs = list(inbox.subscribers)
     plant_gone: collections.deque = collections.deque(maxlen=1000)
 
-    def on_alive(s, k):
-        if s.kind == zenoh.SampleKind.DELETE:
-            plant_gone.append(k)
-    for k, key in enumerate(keys):
-        subs.append(session.liveliness().declare_subscriber(key["alive"] + "/plant", lambda s, k=k: on_alive(s, k)))
-    tokens = [session.liveliness().declare_token(key["alive"] + "/monitor") for key in keys]
+    def on_alive(s):             # .../<thruster>/alive/plant: its plant came (PUT) or went (DELETE)
+        plant_gone.append((str(s.key_expr).rsplit("/", 3)[-3], s.kind == zenoh.SampleKind.PUT))
+    subs.append(session.liveliness().declare_subscriber(wire.key(a.prefix, a.vessel, chunk, "alive") + "/plant",
+                                                        on_alive, history=bool(match)))
 
     def _stop(*_):
         stop["flag"] = True
@@ -838,8 +983,9 @@ def run(a) -> dict:
     signal.signal(signal.SIGTERM, _stop)
     if hasattr(signal, "SIGUSR1"):
         signal.signal(signal.SIGUSR1, lambda *_: stop.update(dump=True))
-    log.info("monitor %d: %s (%d thruster%s): model %s (%s), strategy %s, receive %s, %s", sid, keys[0]["motor"],
-             len(keys), "s" if len(keys) > 1 else "", mons[0].model_path, mons[0].classifier.backend, a.strategy,
+    log.info("monitor %d: %s (%s): model %s (%s), strategy %s, receive %s, %s", sid,
+             wire.key(a.prefix, a.vessel, chunk, "motor"), f"{len(mons)} thrusters" if not match else
+             f"thrusters discovered, at most {capacity}", config.shown(a.model), classifier.backend, a.strategy,
              a.receive, a.listen or a.connect)
     t_start = time.monotonic()
     cpu0 = time.process_time()
@@ -848,11 +994,13 @@ def run(a) -> dict:
     next_hb = next_sec = time.monotonic()
     status_every = float(mcfg["status_every"])
     next_status, status_t, status_n = t_start + status_every, t_start, 0
-    errors_logged = 0
 
     def summarize(final=False):
         wall = max(1e-9, time.monotonic() - t_start)
         summaries = [m.summary(final) for m in mons]
+        if not summaries:        # --match and nothing discovered: an idle thruster's zeros
+            summaries = [Monitor(a.model, a.strategy, None, settings, classifier=classifier, bank=bank,
+                                 row=0).summary(final)]
         summary = dict(summaries[0])
         summary["cpu_percent"] = 100.0 * (time.process_time() - cpu0) / wall
         summary["receive"] = a.receive
@@ -860,8 +1008,9 @@ def run(a) -> dict:
         # share of the wall time spent in the pipeline stages (in "spin" mode CPU % is ~100 by design)
         summary["compute_percent"] = 100.0 * sum(sum(m.stage_ns.values()) for m in mons) / 1e9 / wall
         summary["rss_mb"] = _rss_mb()
-        if len(mons) > 1:
-            summary["thrusters"] = {n: s for n, s in zip(names, summaries)}
+        summary["ignored_messages"] = dict(ignored)
+        if len(mons) > 1 or match:
+            summary["thrusters"] = {n: s for n, s in zip(names, summaries if mons else [])}
             summary["counts"] = {c: sum(s["counts"][c] for s in summaries) for c in summaries[0]["counts"]}
             summary["bad"] = sum(s["bad"] for s in summaries)
             summary["switches"] = sum(s["switches"] for s in summaries)
@@ -880,20 +1029,42 @@ def run(a) -> dict:
             Path(tmp).write_text(json.dumps(summarize()))
             os.replace(tmp, a.summary_json)
 
+    errors_logged = [0]
+
+    def failed(ks, e):          # one message must never stop the monitor
+        for k in ks:
+            mons[k].counts["errors"] += 1
+        if errors_logged[0] < 20:
+            errors_logged[0] += 1
+            log.exception("%s: error handling a message (counted, loop goes on): %r", names[ks[0]], e)
+
+    gather = max(1, int(mcfg["gather_messages"]))
+
+    def route(items):
+        """(kind, key, payload) -> (kind, thruster, payload); messages of thrusters not served are dropped."""
+        out = []
+        for kind, key, payload in items:
+            r = thruster_of(key)
+            if r is not None and r[0] == kind:
+                out.append((kind, r[1], payload))
+        return out
     try:
         while not stop["flag"]:
             item = inbox.get()
             now = time.monotonic()
             if item is not None:
                 last_data = now
-                kind, k, payload = item
-                try:
-                    mons[k].process(payload) if kind == 0 else mons[k].on_truth(payload)
-                except Exception as e:  # one message must never stop the monitor
-                    mons[k].counts["errors"] += 1
-                    if errors_logged < 20:
-                        errors_logged += 1
-                        log.exception("%s: error handling a message (counted, loop goes on): %r", names[k], e)
+                items = [item]
+                while len(items) < gather and (item := inbox.get_nowait()) is not None:
+                    items.append(item)
+                handle_items(mons, route(items), failed)
+            while plant_gone:
+                name, came = plant_gone.popleft()
+                key = wire.key(a.prefix, a.vessel, name, "motor")
+                if came:
+                    thruster_of(key)             # --match: a new plant's thruster is served before its first sample
+                elif key in index:
+                    mons[index[key][1]].end_stream("plant liveliness token gone")
             if now >= next_hb:   # from this loop, so a hung loop stops the heartbeat and the plant falls back
                 hb_seq += 1
                 hb = wire.heartbeat(sid, hb_seq)
@@ -903,8 +1074,6 @@ def run(a) -> dict:
             if now >= next_sec:
                 next_sec = now + 1.0
                 ns = time.monotonic_ns()
-                while plant_gone:
-                    mons[plant_gone.popleft()].end_stream("plant liveliness token gone")
                 for m in mons:
                     m.tick(ns)
                     m.log_bad_counts()
@@ -921,12 +1090,10 @@ def run(a) -> dict:
                 if a.idle_timeout and last_data is not None and now - last_data > a.idle_timeout:
                     log.info("no message for %.1f s: stopping (--idle-timeout)", a.idle_timeout)
                     break
+        items = []
         while (item := inbox.get_nowait()) is not None:  # drain what already arrived
-            kind, k, payload = item
-            try:
-                mons[k].process(payload) if kind == 0 else mons[k].on_truth(payload)
-            except Exception:
-                mons[k].counts["errors"] += 1
+            items.append(item)
+        handle_items(mons, route(items), failed)
     finally:
         for m in mons:
             m.flush_log()

@@ -482,6 +482,10 @@ class PipelineBank:
     def n_features(self) -> int:
         return len(self.feature_index)
 
+    def last_value(self, name: str):
+        """The named signal of the last pass: a float after `update`, an (m, n) array after a block."""
+        return self._last[0][self._index[name]]
+
     @property
     def signals(self) -> dict:
         vals = self._last[0]

@@ -372,6 +372,12 @@ class Recorder:
         self._static[path] = archetype
         self.rec.log(path, archetype, static=True)
 
+    def send_blueprint(self, blueprint) -> None:
+        """Replace the viewer's layout (e.g. a tab for a thruster discovered while recording)."""
+        if self.rec is not None and not self.closed:
+            self.rec.send_blueprint(blueprint)
+            self._bp = blueprint
+
     def set_property(self, name: str, values: dict) -> None:
         """A recording property (shown by the viewer with the recording; `/__properties/<name>` in the
         file): {field: str | int | float | bool}; None values are left out. Sent now and into every

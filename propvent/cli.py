@@ -66,11 +66,19 @@ def positive_list(kind):
     return check
 
 
+def key_chunk(text: str) -> str:
+    """One key-expression chunk for --match ('*', 'pod1$*'): no '/', at most 64 characters."""
+    if not text or "/" in text or len(text) > 64 or not text.isprintable() or " " in text:
+        raise argparse.ArgumentTypeError(f"{text!r}: one key-expression chunk ('*', 'pod$*'), without '/'")
+    return text
+
+
 def thruster_list(text: str) -> list[str]:
     """'pod1,pod2': distinct names usable as one key-expression chunk (no '/', '*', '$', '?', '#')."""
+    from core import wire
     names = [n.strip() for n in text.split(",")]
     for n in names:
-        if not n or any(ch in n for ch in "/*$?# ") :
+        if not wire.valid_thruster_name(n):
             raise argparse.ArgumentTypeError(f"{text!r}: thruster names are comma-separated words (pod1,pod2)")
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"{text!r}: a thruster is named twice")
@@ -266,6 +274,13 @@ def _monitor(p, rt):
     p.add_argument("--names", type=thruster_list, default=None, metavar="POD,POD",
                    help="serve exactly these thrusters (overrides --thruster/--thrusters): several monitor processes "
                         "split a fleet through one router, each with its own key expressions")
+    p.add_argument("--match", type=key_chunk, default=None, metavar="KEYEXPR",
+                   help="serve every thruster of the vessel whose name matches this key-expression chunk, as its plant "
+                        "appears: '*' all of them, 'pod1$*' pod1, pod10, ... (overrides --names/--thrusters); several "
+                        "monitor processes split a fleet through one router, each with its own --match")
+    p.add_argument("--max-thrusters", type=positive_int, default=rt["monitor"]["max_thrusters"], metavar="K",
+                   help="with --match: serve at most this many thrusters; further ones are counted, not served "
+                        "(configs/runtime.toml [monitor] max_thrusters)")
     p.add_argument("--receive", choices=("block", "spin"), default=rt["monitor"]["receive"],
                    help="block: wait for samples; spin: poll without sleeping (lowest latency, one busy core)")
     p.add_argument("--rerun-decimate", type=positive_int, default=rt["monitor"]["recording_decimate"], metavar="K",

@@ -63,7 +63,7 @@ def test_bad_input_is_counted_and_never_commands(small_model):
     feed(mon, [1, 2])
     assert c["replayed"] == 1 and c["samples"] == 3
     assert sent == [] and c["commands"] == 0
-    assert all(np.isfinite(mon.pipeline.update([1.0, 2.0, -3.0], 55.0, "normal")))   # the filters were not poisoned
+    assert all(np.isfinite(mon.bank.update(mon.row, [1.0, 2.0, -3.0], 55.0, "normal")))   # the filters were not poisoned
 
 
 def test_poisoned_sequence_numbers_change_nothing(small_model):
@@ -307,3 +307,63 @@ def test_motion_model_uses_and_needs_the_mru_channel(tmp_path):
 def tmodel_cfg():
     from training import data
     return data.training_config()
+
+
+def test_thrusters_gathered_into_one_block_decide_as_each_alone(small_model):
+    """Issue 11: the monitor process runs the messages of all its thrusters that arrived together as
+    one block of one shared bank (`handle_items`). That gives the same states, commands and counts as
+    each thruster's own monitor taking its messages one by one: random batch lengths, mode changes,
+    a thruster's two messages in one wake-up, a stream that ends and a new one."""
+    from monitor.live import handle_items
+    from monitor.pipeline import PipelineBank, PipelineSettings
+    runs = simulate(config.plant_params(), conditions.parse("12,7,28"), 6.0, seed=4)
+    K = len(runs)
+    rng = np.random.default_rng(3)
+    msgs = []                        # per thruster: [(sid, payload)] in order
+    for k, r in enumerate(runs):
+        x = np.column_stack([r["i_a"], r["i_b"], r["i_c"], r["speed_rpm"]])
+        mode, out, a = np.asarray(r["mode"]), [], 0
+        while a < len(x):
+            b = min(len(x), a + int(rng.integers(1, 13)))
+            if (mode[a:b] != mode[a]).any():                 # one mode per message: cut at a change
+                b = a + int(np.flatnonzero(mode[a:b] != mode[a])[0])
+            sid = SID + (k == 1 and a >= 3000)             # thruster 1: a new stream from sample 3000
+            out.append((sid, wire.encode_motor(sid, a, 0, 1_000_000, float(r["t_sim"][a]), mode[a], x[a:b])))
+            a = b
+        msgs.append(out)
+    assert any(len(set(np.asarray(r["mode"]))) == 2 for r in runs)
+
+    def monitors(shared):
+        sent = [[] for _ in range(K)]
+        bank = PipelineBank(PipelineSettings.from_config(), K) if shared else None
+        mons = []
+        for k in range(K):
+            mons.append(Monitor(small_model, "predict", publish_cmd=sent[k].append, name=f"pod{k}", bank=bank,
+                                row=k if shared else 0, classifier=mons[0].classifier if mons else None))
+        return mons, sent
+
+    alone, sent_alone = monitors(False)
+    shared, sent_shared = monitors(True)
+    pos = [0] * K
+    failures = []
+    while any(p < len(m) for p, m in zip(pos, msgs)):
+        items = []
+        for k in rng.permutation(K).tolist():               # each wake-up: 0-3 messages of every thruster
+            for _ in range(int(rng.integers(0, 4))):
+                if pos[k] < len(msgs[k]):
+                    sid, payload = msgs[k][pos[k]]
+                    if sid != SID and msgs[k][pos[k] - 1][0] == SID:      # the old stream ended
+                        alone[k].end_stream("test")
+                        shared[k].end_stream("test")
+                    items.append((0, k, payload))
+                    pos[k] += 1
+        for _, k, payload in items:
+            alone[k].process(payload)
+        handle_items(shared, items, lambda ks, e: failures.append((ks, e)))
+    assert not failures
+    for k in range(K):
+        a, s = alone[k], shared[k]
+        assert a.counts == s.counts and a.counts["samples"] == len(runs[k]["t_sim"])
+        assert np.array_equal(a.predicted_states(0, a.newest), s.predicted_states(0, s.newest))
+        assert a.switches == s.switches and len(sent_alone[k]) == len(sent_shared[k])
+    assert sum(m.switches for m in alone) > 0 and shared[1].counts["streams"] == 2

@@ -245,8 +245,9 @@ def schema_json() -> dict:
 # --- motor samples --------------------------------------------------------------------------
 
 class Motor:
-    """A decoded, validated motor message. rows: n tuples (i_a, i_b, i_c, speed_rpm); array(): the
-    same as an (n, 4) float64 array (the block path); mru: None, or n tuples (acc_z_stern, pitch_rate)."""
+    """A decoded, validated motor message. rows: n rows (i_a, i_b, i_c, speed_rpm) (tuples or lists);
+    array(): the same as an (n, 4) float64 array (the block path); mru: None, or n rows (acc_z_stern,
+    pitch_rate)."""
 
     __slots__ = ("sid", "seq", "n", "t_ns", "period_ns", "t_sim", "mode", "rows", "_x", "mru")
 
@@ -274,18 +275,19 @@ def encode_motor(sid: int, seq: int, t_ns: int, period_ns: int, t_sim: float, mo
 
 
 def _decode_mru(obj: dict, n: int):
-    """The optional motion columns -> None or n tuples (acc_z_stern, pitch_rate), bounded."""
+    """The optional motion columns -> None or n rows [acc_z_stern, pitch_rate], bounded."""
     m = obj.get("mru")
     if m is None:
         return None
     if type(m) is not bytes or len(m) != n * NMRU * 8:
         raise WireError(f"field 'mru' must be n * 16 = {n * NMRU * 8} bytes")
     arr = np.frombuffer(m, "<f8").reshape(n, NMRU)
-    if not np.isfinite(arr).all():
-        raise WireError("non-finite MRU value", "nan")
-    if np.abs(arr[:, 0]).max() > MAX_ACC or np.abs(arr[:, 1]).max() > MAX_RATE:
+    acc, rate = np.abs(arr).max(axis=0).tolist()      # one pass; NaN propagates and fails both comparisons
+    if not (acc <= MAX_ACC and rate <= MAX_RATE):
+        if not np.isfinite(arr).all():
+            raise WireError("non-finite MRU value", "nan")
         raise WireError(f"MRU value beyond +-{MAX_ACC:g} m/s^2 / +-{MAX_RATE:g} rad/s", "out_of_range")
-    return [tuple(r) for r in arr.tolist()]
+    return arr.tolist()
 
 
 def decode_motor(payload) -> Motor:
@@ -314,11 +316,12 @@ def decode_motor(payload) -> Motor:
             raise WireError(f"sample beyond +-{MAX_I:g} A / +-{MAX_RPM:g} rpm: {r}", "out_of_range")
         return Motor(sid, seq, 1, t_ns, per, t_sim, mode, (r,), x, _decode_mru(obj, 1) if "mru" in obj else None)
     arr = np.frombuffer(x, "<f8").reshape(n, NCOL)
-    if not np.isfinite(arr).all():
-        raise WireError("non-finite sample value in the batch", "nan")
-    if np.abs(arr[:, :3]).max() > MAX_I or np.abs(arr[:, 3]).max() > MAX_RPM:
+    a, b, c, w = np.abs(arr).max(axis=0).tolist()     # one pass; NaN propagates and fails every comparison
+    if not (a <= MAX_I and b <= MAX_I and c <= MAX_I and w <= MAX_RPM):
+        if not np.isfinite(arr).all():
+            raise WireError("non-finite sample value in the batch", "nan")
         raise WireError(f"batch value beyond +-{MAX_I:g} A / +-{MAX_RPM:g} rpm", "out_of_range")
-    return Motor(sid, seq, n, t_ns, per, t_sim, mode, [tuple(r) for r in arr.tolist()], x, _decode_mru(obj, n))
+    return Motor(sid, seq, n, t_ns, per, t_sim, mode, arr.tolist(), x, _decode_mru(obj, n) if "mru" in obj else None)
 
 
 # --- truth (simulation only) ----------------------------------------------------------------

@@ -32,6 +32,7 @@ from __future__ import annotations
 import array
 import collections
 import copy
+import gc
 import json
 import logging
 import math
@@ -115,7 +116,8 @@ class Monitor:
         self.max_resolve = min(self.H, int(mcfg["max_resolve_samples"]))
         # array.array for the per-sample item writes (a few times cheaper than numpy scalars), numpy
         # views of the same memory for the vectorised truth updates
-        self._pred_a, self._truth_a, self._level_a = (array.array("b", bytes(self.H)) for _ in range(3))
+        self._pred_a, self._truth_a = (array.array("b", bytes(self.H)) for _ in range(2))
+        self._level_a = array.array("b", b"\xff" * self.H)
         self.pred = np.frombuffer(self._pred_a, np.int8)     # predicted state (0: none)
         self.truth = np.frombuffer(self._truth_a, np.int8)   # true state (0: not known yet)
         self.level = np.frombuffer(self._level_a, np.int8)   # true ventilation level (-1: not known)
@@ -152,6 +154,10 @@ class Monitor:
             self.flush_log()
             self.close_episode()
             self._judge_episodes(final=True)
+        if getattr(self, "newest", -1) >= 0:   # the rings hold this stream's samples (else they are clear):
+            self.pred[:] = 0                   # 3 x history_samples bytes, ~1 ms each, so not at every start
+            self.truth[:] = 0
+            self.level[:] = -1
         self.bank.reset(self.row)
         self.strategy = copy.deepcopy(self._fresh)
         self.mode = "normal"
@@ -161,9 +167,6 @@ class Monitor:
         self.last_msg_ns = now
         self.cmd_seq_sent_ns = 0
         self.adverse_on = None
-        self.pred[:] = 0
-        self.truth[:] = 0
-        self.level[:] = -1
         self.truth_newest = -1
         self._lane_state = 0     # the predicted-state lane starts afresh (0: nothing logged in this stream)
         self._truth_prev = (-2, -1)   # (seq, level) of the last sample of the last truth message (recording)
@@ -686,7 +689,7 @@ def features_of(mons: list, msgs: list) -> list:
         ta = time.perf_counter_ns()
         first = mons[idx[0]]
         bank, clf = first.bank, first.classifier
-        X = np.array([msgs[i].rows for i in idx])                        # (g, n, 4)
+        X = np.frombuffer(b"".join([msgs[i]._x for i in idx]), "<f8").reshape(len(idx), n, wire.NCOL)   # (g, n, 4)
         mode = np.array([[1.0 if msgs[i].mode == "adverse" else 0.0] for i in idx]).repeat(n, axis=1)
         acc = np.array([[r[0] for r in msgs[i].mru] for i in idx]) if mru else None
         F = bank.update_block(X[:, :, :3], X[:, :, 3], mode, rows=[mons[i].row for i in idx], extra=("i_rms_raw",),
@@ -940,6 +943,7 @@ def run(a) -> dict:
         index[keys["motor"]], index[keys["truth"]] = (0, k), (1, k)
         if match:
             log.info("thruster %s discovered (%d of at most %d): serving it", name, k + 1, capacity)
+            gc.freeze()
         return k
 
     def thruster_of(key: str):
@@ -1039,6 +1043,10 @@ def run(a) -> dict:
             log.exception("%s: error handling a message (counted, loop goes on): %r", names[ks[0]], e)
 
     gather = max(1, int(mcfg["gather_messages"]))
+    # what exists now (model, filters, rings: ~1e6 objects) leaves the garbage collector's view: a full
+    # collection over it stalled the loop ~60 ms every ~1.5 s at 40 thrusters (p99 80 ms -> 16 ms)
+    gc.freeze()
+    linger = float(mcfg["gather_wait"])
 
     def route(items):
         """(kind, key, payload) -> (kind, thruster, payload); messages of thrusters not served are dropped."""
@@ -1054,6 +1062,8 @@ def run(a) -> dict:
             now = time.monotonic()
             if item is not None:
                 last_data = now
+                if linger and len(mons) > 1:
+                    time.sleep(linger)           # the rest of this period's burst: one block, not one per message
                 items = [item]
                 while len(items) < gather and (item := inbox.get_nowait()) is not None:
                     items.append(item)

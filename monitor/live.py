@@ -65,6 +65,16 @@ BAD = ("malformed", "nan", "out_of_range", "replayed", "far_jump", "foreign_stre
 _KNOWN = np.array([state_known_at_once(lv) for lv in range(3)], np.int8)   # level -> state (0 = pending)
 
 
+def ring_write(ring: array.array, k0: int, values: bytes) -> None:
+    """values into the int8 ring from index k0 on, wrapping at its end (len(values) <= len(ring))."""
+    n, H = len(values), len(ring)
+    if k0 + n <= H:
+        ring[k0:k0 + n] = array.array("b", values)
+    else:
+        ring[k0:] = array.array("b", values[:H - k0])
+        ring[:k0 + n - H] = array.array("b", values[H - k0:])
+
+
 class Monitor:
     """One thruster's monitor. Transport-free core: `process(payload)` for motor messages,
     `on_truth(payload)` for truth, `tick(now_ns)` for time-driven work; `run()` adds the Zenoh loop."""
@@ -284,41 +294,56 @@ class Monitor:
 
     def decide(self, m: wire.Motor, FS, RMS, PS) -> None:
         """The samples of one accepted message, in order, from their features and class probabilities:
-        strategy, commands (sent as soon as a sample decides one), state publishing, accuracy rings,
-        latency and logging."""
-        strat, H = self.strategy, self.H
-        pred_a, truth_a, level_a, now_ns, lat = self._pred_a, self._truth_a, self._level_a, time.monotonic_ns, self._lat
-        dt = m.period_ns * 1e-9
+        strategy per sample (a command leaves as soon as a sample decides one; states published every
+        `decimate`-th sample), then per message the accuracy rings, counts, latency (each sample's
+        scheduled time to the decision of the message's last sample) and the recording."""
+        strat, n, seq0, period = self.strategy, m.n, m.seq, m.period_ns
+        dt = period * 1e-9
         rec = self.recorder is not None
+        pub = self.publish_state is not None
+        now_ns, perf = time.monotonic_ns, time.perf_counter_ns
         sn = self.stage_ns
-        for j, (a, b, c, w) in enumerate(m.rows):
-            seq = m.seq + j
-            feats, p = FS[j], PS[j]
-            state = p.index(max(p)) + 1
-            tc = time.perf_counter_ns()
+        tc = perf()
+        states = [p.index(max(p)) + 1 for p in PS]
+        modes = [] if rec else None
+        t_pub = 0
+        for j in range(n):
+            seq, state = seq0 + j, states[j]
             t_sim = m.t_sim + j * dt
-            mode = strat.update(t_sim, state, feats)
-            td = time.perf_counter_ns()
+            mode = strat.update(t_sim, state, FS[j])
             if mode != self.mode:
                 self._command(mode, state, seq, t_sim, switch=True)
-            elif mode != m.mode and j == m.n - 1 and time.monotonic_ns() - self.cmd_seq_sent_ns > self.resend_ns:
-                self._command(mode, state, seq, t_sim, switch=False)   # the plant shows another mode: say it again
-            t_ns = m.t_ns + j * m.period_ns
-            tn = now_ns()
-            lat_us = (tn - t_ns) / 1e3
-            if self.publish_state is not None and seq % self.decimate == 0:
-                self.publish_state(wire.pack(wire.monitor_state(self.sid, self.plant_sid, seq, t_ns, p, state, mode, lat_us)))
-            te = time.perf_counter_ns()
-            lat.append(lat_us)
-            if len(lat) >= 1024:
-                self._flush_latency()
-            k = seq % H
-            pred_a[k] = state
-            truth_a[k] = 0
-            level_a[k] = -1
-            self.state_counts[state] += 1
-            self.counts["samples"] += 1
+            if pub and seq % self.decimate == 0:
+                tp = perf()
+                t_ns = m.t_ns + j * period
+                self.publish_state(wire.pack(wire.monitor_state(self.sid, self.plant_sid, seq, t_ns, PS[j], state, mode,
+                                                                (now_ns() - t_ns) / 1e3)))
+                t_pub += perf() - tp
             if rec:
+                modes.append(mode)
+        if mode != m.mode and now_ns() - self.cmd_seq_sent_ns > self.resend_ns:   # the plant shows another mode:
+            self._command(mode, states[-1], seq0 + n - 1, m.t_sim + (n - 1) * dt, switch=False)   # say it again
+        tn = now_ns()
+        td = perf()
+        lats = [(tn - m.t_ns - j * period) / 1e3 for j in range(n)]
+        self._lat.extend(lats)
+        if len(self._lat) >= 1024:
+            self._flush_latency()
+        k0 = seq0 % self.H
+        ring_write(self._pred_a, k0, bytes(states))
+        ring_write(self._truth_a, k0, bytes(n))
+        ring_write(self._level_a, k0, b"\xff" * n)
+        sc = self.state_counts
+        if n == 1:
+            sc[states[0]] += 1
+        else:
+            for st in (1, 2, 3, 4):
+                sc[st] += states.count(st)
+        self.counts["samples"] += n
+        if rec:
+            for j, (a, b, c, w) in enumerate(m.rows):
+                seq, state, feats, p, mode = seq0 + j, states[j], FS[j], PS[j], modes[j]
+                t_sim = m.t_sim + j * dt
                 if state != self._lane_state:        # state changes always, whatever the decimation
                     if not self._lane_state:
                         self._lanes.append((seq, t_sim, tn, 0))   # a stream's first sample: the mode lane too
@@ -327,15 +352,14 @@ class Monitor:
                 if seq % self.log_every == 0:
                     self._buf[self._nbuf] = (seq, t_sim, tn, a, b, c, w, feats[0], feats[1], RMS[j], feats[2],
                                              feats[3], p[0], p[1], p[2], p[3], state, 1.0 if mode == "adverse" else 0.0,
-                                             lat_us)
+                                             lats[j])
                     self._nbuf += 1
                     if self._nbuf == LOG_BATCH:
                         self.flush_log()
-                self._last_proc = (seq, tn)
-            tf = time.perf_counter_ns()
-            sn["strategy"] += td - tc
-            sn["publish"] += te - td
-            sn["logging"] += tf - te
+            self._last_proc = (seq0 + n - 1, tn)
+        sn["strategy"] += td - tc - t_pub
+        sn["publish"] += t_pub
+        sn["logging"] += perf() - td
 
     def _flush_latency(self) -> None:
         """Add the buffered latencies to the histogram at once (numpy), not one Python call each."""

@@ -5,6 +5,7 @@ samples do not depend on the block size or on which other conditions run beside 
 """
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import time
@@ -105,24 +106,28 @@ def simulate(params, conditions, duration, rate=1000.0, sea="regular", seed=0, b
 
 
 def _simulate_part(job):
-    params, conditions, duration, rate, sea, seed, switching, progress = job
-    return simulate(params, conditions, duration, rate, sea, seed, progress=progress, switching=switching)
+    params, conditions, duration, rate, sea, seed, switching, progress, reduce = job
+    runs = simulate(params, conditions, duration, rate, sea, seed, progress=progress, switching=switching)
+    return runs if reduce is None else [reduce(c, r) for c, r in zip(conditions, runs)]
 
 
 def simulate_parallel(params, conditions, duration, rate=1000.0, sea="regular", seed=0, jobs=1, progress=False,
-                      switching=None):
+                      switching=None, reduce=None):
     """`simulate` with the conditions split over `jobs` processes (still arrays inside each). A
     condition's samples do not depend on which others run beside it, so the result is the same;
-    the switching schedule's random draws are per condition too (TruthSwitching seeds per condition)."""
+    the switching schedule's random draws are per condition too (TruthSwitching seeds per condition).
+    reduce(condition, columns) -> result, if given, runs where the condition was simulated and only its
+    result comes back (writing a file, a summary): 600 s of one condition is ~80 MB of columns, which
+    a pickle back to the parent would spend seconds on."""
     jobs = max(1, min(int(jobs), len(conditions)))
     if jobs == 1:
-        return simulate(params, conditions, duration, rate, sea, seed, progress=progress, switching=switching)
+        return _simulate_part((params, conditions, duration, rate, sea, seed, switching, progress, reduce))
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     parts = [conditions[i::jobs] for i in range(jobs)]
     with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as ex:
-        results = list(ex.map(_simulate_part, [(params, p, duration, rate, sea, seed, switching, progress and i == 0)
-                                               for i, p in enumerate(parts)]))
+        results = list(ex.map(_simulate_part, [(params, p, duration, rate, sea, seed, switching, progress and i == 0,
+                                                reduce) for i, p in enumerate(parts)]))
     by_cond = {}
     for p, res in zip(parts, results):
         for c, r in zip(p, res):
@@ -137,24 +142,14 @@ def state_shares(state) -> dict:
 def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1000.0, sea="regular", seed=0,
                   progress=True, jobs=1) -> dict:
     """Simulate and write <out_dir>/cond_XX_<sea>.parquet plus manifest.json; returns the manifest."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     from core import config
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    runs = simulate_parallel(params, conditions, duration, rate, sea, seed, jobs, progress=progress)
+    entries = simulate_parallel(params, conditions, duration, rate, sea, seed, jobs, progress=progress,
+                                reduce=functools.partial(_write_condition, str(out), sea, seed, rate))
     sim_wall = time.perf_counter() - t0
-    entries = []
-    for c, cols in zip(conditions, runs):
-        name = f"cond_{c.no:02d}_{sea}.parquet" if c.no else f"cond_w{c.wind:g}_T{c.period:g}_H{c.hs:g}_{sea}.parquet"
-        table = pa.table({k: (pa.array(v.tolist()) if v.dtype == object else v) for k, v in cols.items()})
-        meta = {"condition": json.dumps(c.__dict__), "sea": sea, "seed": str(seed), "rate": str(rate)}
-        pq.write_table(table.replace_schema_metadata(meta), out / name, compression="zstd")
-        entries.append({"file": name, **c.__dict__, "category": category(cols["level"]),
-                        "state_share": state_shares(cols["state"]), "samples": len(cols["seq"])})
     manifest = {
         "kind": "propvent-dataset", "sea": sea, "seed": seed, "rate": rate, "duration": duration,
         "config_hash": config.digest(params), "plant_params": params,
@@ -170,11 +165,24 @@ def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1
     return manifest
 
 
+def _write_condition(out: str, sea: str, seed: int, rate: float, c: Condition, cols: dict) -> dict:
+    """One condition's columns -> <out>/cond_XX_<sea>.parquet (in the process that simulated it);
+    returns its manifest entry."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    name = f"cond_{c.no:02d}_{sea}.parquet" if c.no else f"cond_w{c.wind:g}_T{c.period:g}_H{c.hs:g}_{sea}.parquet"
+    table = pa.table({k: (pa.array(v.tolist()) if v.dtype == object else v) for k, v in cols.items()})
+    meta = {"condition": json.dumps(c.__dict__), "sea": sea, "seed": str(seed), "rate": str(rate)}
+    pq.write_table(table.replace_schema_metadata(meta), Path(out) / name, compression="zstd")
+    return {"file": name, **c.__dict__, "category": category(cols["level"]),
+            "state_share": state_shares(cols["state"]), "samples": len(cols["seq"])}
+
+
 def conditions_table(manifest: dict) -> str:
     """Markdown table: each condition's Table 1 inputs, category and share of each state."""
     lines = [f"{manifest['sea']} seas, {manifest['duration']:g} s per condition at {manifest['rate']:g} Hz, seed "
              f"{manifest['seed']} (`propvent dataset --sea {manifest['sea']} --duration {manifest['duration']:g}`); "
-             f"simulated at {manifest['realtime_factor']:g}x real time in aggregate", "",
+             f"simulated and written at {manifest['realtime_factor']:g}x real time in aggregate", "",
              "| no | wind m/s | period s | Hs m | application | category | state 1 | state 2 | state 3 | state 4 |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for e in manifest["conditions"]:

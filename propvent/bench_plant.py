@@ -12,11 +12,21 @@ from plant_sim import compiled
 from plant_sim.dataset import simulate_parallel
 
 
+def _summary(c, cols) -> dict:
+    """What comes back from a worker: the samples simulated and a checksum of the speed (the columns stay
+    where they were made: bench-plant times the simulator, not a pickle of its output)."""
+    return {"no": c.no, "samples": len(cols["seq"]), "speed_sum": float(cols["speed_rpm"].sum())}
+
+
 def main(a):
     conds = conditions.table()
     t0 = time.perf_counter()
-    simulate_parallel(config.plant_params(), conds, a.duration, a.rate, a.sea, a.seed, jobs=a.jobs, switching=False)
+    sums = simulate_parallel(config.plant_params(), conds, a.duration, a.rate, a.sea, a.seed, jobs=a.jobs,
+                             switching=False, reduce=_summary)
     wall = time.perf_counter() - t0
+    if sum(s["samples"] for s in sums) != len(conds) * round(a.duration * a.rate):
+        raise RuntimeError(f"bench-plant: {sum(s['samples'] for s in sums)} samples simulated, expected "
+                           f"{len(conds) * round(a.duration * a.rate)}")
     res = {"conditions": len(conds), "sim_seconds_each": a.duration, "rate_hz": a.rate, "sea": a.sea,
            "wall_s": round(wall, 2), "realtime_factor_aggregate": round(len(conds) * a.duration / wall, 1),
            "target": ">= 1000x (32 x 600 s in <= 19 s)", "cpus": os.cpu_count(), "jobs": a.jobs,

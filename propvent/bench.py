@@ -36,10 +36,11 @@ def _env(cpu):
     return env
 
 
-def _cpu_s(pid: int) -> float | None:
-    """User + system CPU seconds of a process so far (Linux /proc), None elsewhere."""
+def _cpu_s(pid: int, task: int | None = None) -> float | None:
+    """User + system CPU seconds of a process (or of its thread `task`) so far (Linux /proc), None elsewhere."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        path = f"/proc/{pid}/task/{task}/stat" if task else f"/proc/{pid}/stat"
+        fields = Path(path).read_text().rsplit(")", 1)[1].split()
         return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError):
         return None
@@ -79,7 +80,7 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
                                  env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(probe)
         _wait_for_monitor(ep, wire.thruster_names(config.load("runtime.toml")["topics"]["thruster"], thrusters), 120)
-        cpu0 = _cpu_s(mon.pid)
+        cpu0, main0 = _cpu_s(mon.pid), _cpu_s(mon.pid, mon.pid)     # the process, and its main (Python loop) thread
         condition = config.load("runtime.toml")["demo"]["condition"]
         sim = subprocess.Popen(propvent_cmd("sim", "--condition", condition, "--rate", str(rate), "--batch", str(batch),
                                             "--duration", str(duration), "--thrusters", str(thrusters), "--connect", ep,
@@ -87,7 +88,7 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
                                env=_env(0), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(sim)
         s_out, s_err = sim.communicate(timeout=duration + 180)
-        cpu1 = _cpu_s(mon.pid)
+        cpu1, main1 = _cpu_s(mon.pid), _cpu_s(mon.pid, mon.pid)
         m_out, m_err = mon.communicate(timeout=120)
         probe.send_signal(signal.SIGTERM)
         p_out, p_err = probe.communicate(timeout=30)
@@ -113,6 +114,9 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
         "command_applied_us": s.get("command_applied_us"),
         "monitor_compute_us_per_sample": m["compute_us_per_sample"], "stage_us_per_sample": m["stage_us_per_sample"],
         "monitor_cpu_us_per_sample": (cpu1 - cpu0) / n * 1e6 if cpu0 is not None and cpu1 is not None else None,
+        # the main thread runs the Python loop (decode, pipeline, classifier, strategy, puts); the others are
+        # Zenoh's (network I/O, routing) and the subscriber callbacks' queueing
+        "monitor_main_thread_cpu_us_per_sample": (main1 - main0) / n * 1e6 if main0 is not None and main1 is not None else None,
         "classifier_backend": m["classifier_backend"],
         "cpu_percent": {"sim": s.get("cpu_percent"), "monitor": m.get("cpu_percent")},
         "monitor_compute_percent": m.get("compute_percent"),
@@ -305,20 +309,23 @@ def markdown(res) -> str:
                      f"{e['round_trip_us']['p50']:.0f} | {e['lost']} |")
     lines += ["", "## Thrusters x batch (issue 11)", "",
               "Per run: CPU % of a core of each process over the run; the monitor's CPU per sample is its process CPU "
-              "from the moment its classifier was ready until the plant was done, divided by the samples; compute per "
-              "sample is the time in its pipeline stages alone (the split below). The bench has no separate router: "
-              "the monitor's session listens and routes (the demo and the drill run one).", "",
-              "| thrusters | batch | rate Hz | receive | CPU % plant / monitor | monitor CPU us/sample | monitor compute "
-              "us/sample | scheduled time to state p50 / p99 us | p50 vs echo | lost | missing |",
+              "from the moment its classifier was ready until the plant was done, divided by the samples, and of it the "
+              "main thread's (the Python loop: decode, pipeline, classifier, strategy, puts; the rest is Zenoh's threads); "
+              "compute per sample is the wall time in its pipeline stages (the split below; it includes waits for the "
+              "core). The bench has no separate router: the monitor's session listens and routes (the demo and the "
+              "drill run one).", "",
+              "| thrusters | batch | rate Hz | receive | CPU % plant / monitor | monitor CPU us/sample (main thread) | "
+              "monitor compute us/sample | scheduled time to state p50 / p99 us | p50 vs echo | lost | missing |",
               "|---|---|---|---|---|---|---|---|---|---|---|"]
     echo = {(e["rate_hz"], e["receive"]): e for e in res["echo"]}
     for r in res["runs"]:
         lo = r["latency_to_monitor_output_us"]
         e = echo.get((r["rate_hz"], r["receive"]))
-        cpu = r.get("monitor_cpu_us_per_sample")
+        cpu, main = r.get("monitor_cpu_us_per_sample"), r.get("monitor_main_thread_cpu_us_per_sample")
         lines.append(f"| {r['thrusters']} | {r['batch']} | {r['rate_hz']:g} | {r['receive']} | "
                      f"{r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f} | "
-                     f"{'-' if cpu is None else f'{cpu:.1f}'} | {r['monitor_compute_us_per_sample']:.1f} | "
+                     f"{'-' if cpu is None else f'{cpu:.1f}'} ({'-' if main is None else f'{main:.1f}'}) | "
+                     f"{r['monitor_compute_us_per_sample']:.1f} | "
                      f"{lo['p50']:.0f} / {lo['p99']:.0f} | "
                      f"{(lo['p50'] - e['one_way_us']['p50']) if e else float('nan'):+.0f} | {r['lost']} | {r['missing']} |")
     lines += ["", "## Simulator + monitor: latency", "",
@@ -392,7 +399,7 @@ def main(a) -> int:
     for rate in rates:
         for mode in modes:
             print(f"bench: echo baseline at {rate:g} Hz ({mode})", flush=True)
-            res["echo"].append(run_echo(rate, a.duration, mode))
+            res["echo"].append(run_echo(rate, a.echo_duration or a.duration, mode))
             for k in counts:
                 for b in batches or [None]:
                     print(f"bench: simulator + monitor at {rate:g} Hz x {k} thruster(s), batch {b or 'auto'} ({mode})",

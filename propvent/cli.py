@@ -316,6 +316,8 @@ def _bench(p, rt):
     p.add_argument("--rates", type=positive_list(positive_float), default="100,1000,5000", help="sample rates, comma list [Hz]")
     p.add_argument("--thrusters", type=positive_list(positive_int), default="1,4,16", help="thruster counts, comma list")
     p.add_argument("--duration", type=positive_float, default=20.0, help="seconds per run [s]")
+    p.add_argument("--echo-duration", type=positive_float, default=None,
+                   help="seconds of the bare Zenoh echo baseline [s] (default: --duration)")
     p.add_argument("--receive", default="block,spin", help="monitor receive modes to measure, comma list of block, spin")
     p.add_argument("--batch", type=positive_list(positive_int), default="",
                    help="samples per motor message, comma list (default: one message per ms)")

@@ -131,6 +131,17 @@ def test_history_is_a_ring(small_model, tmp_path, monkeypatch):
     assert mon.latency.n == 3000 and len(mon.latency.counts) == mon.latency.nbins
 
 
+def test_ring_write_wraps():
+    """A message's states go into the history ring by slices, wrapping at its end."""
+    import array
+    from monitor.live import ring_write
+    ring = array.array("b", bytes(7))
+    ring_write(ring, 5, bytes([1, 2, 3, 4]))
+    assert ring.tolist() == [3, 4, 0, 0, 0, 1, 2]
+    ring_write(ring, 0, b"\xff" * 7)
+    assert ring.tolist() == [-1] * 7
+
+
 def test_model_with_other_pipeline_settings_is_refused(small_model, tmp_path):
     bad = tmp_path / "other.ubj"
     shutil.copy(small_model, bad)

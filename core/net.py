@@ -156,13 +156,20 @@ def open_session(config_file=None, listen=None, connect=None, mode=None, retry_s
 # --- publishers: the wire encoding on every put, QoS by purpose ------------------------------------
 
 def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
-    """kind "data" (samples, truth, state): default priority, blocking congestion control (no silent
-    drops after a VM stall, REFERENCE.md 2); "control" (commands, heartbeats): real-time priority,
-    blocking, express (sent at once, not batched)."""
+    """kind "data" (samples, truth): default priority, blocking congestion control (no silent drops
+    after a VM stall, REFERENCE.md 2); "control" (commands, heartbeats): real-time priority, blocking,
+    express (sent at once, not batched); "telemetry" (the monitor's state): dropped when the link is
+    congested, so a subscriber that stops reading can never stall the monitor's loop and silence its
+    heartbeat (measured: a state subscriber paused ~1 s by its own garbage collector blocked the
+    monitor's puts that long and the plant fell back)."""
     enc = zenoh.Encoding(config_encoding())
     if kind == "control":
         return session.declare_publisher(key_expr, encoding=enc, priority=zenoh.Priority.REAL_TIME,
                                          congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    if kind == "telemetry":
+        return session.declare_publisher(key_expr, encoding=enc, congestion_control=zenoh.CongestionControl.DROP)
+    if kind != "data":
+        raise ValueError(f"publisher kind must be data, control or telemetry, not {kind!r}")
     return session.declare_publisher(key_expr, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK)
 
 

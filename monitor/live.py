@@ -951,10 +951,11 @@ def run(a) -> dict:
         mon = Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, classifier=classifier, sid=sid,
                       name=name, trigger=trigger, log_every=log_every, bank=bank, row=k)
         mon.publish_cmd = net.publisher(session, keys["cmd"], "control").put
-        mon.publish_state = net.publisher(session, keys["state"]).put
+        mon.publish_state = net.publisher(session, keys["state"], "telemetry").put
         if rec is not None:
             if k == 0:
-                for prop, values in recording_properties(a, mon, names or [name], sid).items():
+                for prop, values in recording_properties(a, mon, [f"{match} (discovered)"] if match else names,
+                                                         sid).items():
                     rec.set_property(prop, values)
             mon.attach_recorder(rec, f"{a.vessel}/{name}")
             if match:                              # a tab for it in the viewer

@@ -135,6 +135,9 @@ def _probe(ep, rate, timeout):
     """Beside the plant (core 0): time the arrival of the monitor's state and commands for every thruster.
     Zenoh callbacks only stamp the arrival; this process's main thread sleeps, so they run at once.
     Stops on SIGTERM (the bench, once the plant is done) or after `timeout` s."""
+    import gc
+    gc.disable()        # the arrivals list grows for the whole run: a full collection over it would pause the
+                        # callbacks, and a paused subscriber is not what the bench measures
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     rt = config.load("runtime.toml")["topics"]

@@ -330,13 +330,14 @@ class Monitor:
         if len(self._lat) >= 1024:
             self._flush_latency()
         k0 = seq0 % self.H
-        ring_write(self._pred_a, k0, bytes(states))
-        ring_write(self._truth_a, k0, bytes(n))
-        ring_write(self._level_a, k0, b"\xff" * n)
         sc = self.state_counts
-        if n == 1:
+        if n == 1:                     # one sample (the latency-critical path): item writes
+            self._pred_a[k0], self._truth_a[k0], self._level_a[k0] = states[0], 0, -1
             sc[states[0]] += 1
         else:
+            ring_write(self._pred_a, k0, bytes(states))
+            ring_write(self._truth_a, k0, bytes(n))
+            ring_write(self._level_a, k0, b"\xff" * n)
             for st in (1, 2, 3, 4):
                 sc[st] += states.count(st)
         self.counts["samples"] += n

@@ -117,7 +117,7 @@ def simulate_parallel(params, conditions, duration, rate=1000.0, sea="regular", 
     condition's samples do not depend on which others run beside it, so the result is the same;
     the switching schedule's random draws are per condition too (TruthSwitching seeds per condition).
     reduce(condition, columns) -> result, if given, runs where the condition was simulated and only its
-    result comes back (writing a file, a summary): 600 s of one condition is ~80 MB of columns, which
+    result comes back (writing a file, a summary): 600 s of one condition is ~130 MB of columns, which
     a pickle back to the parent would spend seconds on."""
     jobs = max(1, min(int(jobs), len(conditions)))
     if jobs == 1:

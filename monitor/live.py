@@ -921,7 +921,7 @@ def run(a) -> dict:
     decimate = config.load("strategy.toml")["switching"]["decimate_state"]
     # the model is checked before any network I/O, so a wrong model fails fast and clearly; the session
     # opens before the classifier is built, so clients can connect while a new model compiles (~10-30 s once)
-    booster, manifest, _ = load_model(a.model)
+    booster, manifest, model_path = load_model(a.model)    # a.model None: the shipped model
     settings = settings_for(manifest)
     trigger = None
     if a.strategy == "horizon":    # the trigger model of the same feature set, checked before any I/O too
@@ -1015,7 +1015,7 @@ def run(a) -> dict:
         signal.signal(signal.SIGUSR1, lambda *_: stop.update(dump=True))
     log.info("monitor %d: %s (%s): model %s (%s), strategy %s, receive %s, %s", sid,
              wire.key(a.prefix, a.vessel, chunk, "motor"), f"{len(mons)} thrusters" if not match else
-             f"thrusters discovered, at most {capacity}", config.shown(a.model), classifier.backend, a.strategy,
+             f"thrusters discovered, at most {capacity}", config.shown(model_path), classifier.backend, a.strategy,
              a.receive, a.listen or a.connect)
     t_start = time.monotonic()
     cpu0 = time.process_time()

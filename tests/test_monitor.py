@@ -282,6 +282,14 @@ def test_text_summary_and_status_line(small_model, endpoint):
     assert "propvent monitor summary" in r.stdout and not r.stdout.lstrip().startswith("{")
 
 
+def test_monitor_runs_the_shipped_model_by_default(endpoint):
+    """Without --model the monitor serves the shipped model (and discovers thrusters with --match)."""
+    r = run_propvent("monitor", "--listen", endpoint, "--match", "*", "--duration", "1", "--json", timeout=300)
+    s = json.loads(r.stdout.strip().splitlines()[-1])["monitor"]
+    assert s["thrusters"] == {} and s["counts"]["samples"] == 0
+    assert "default.ubj" in r.stderr and "thrusters discovered" in r.stderr
+
+
 def test_motion_model_uses_and_needs_the_mru_channel(tmp_path):
     """Issue 9: a model of the motion feature set records its input; the monitor builds that pipeline,
     gives the same states live (singles and batches) as the replay, and refuses a stream without the

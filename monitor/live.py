@@ -268,26 +268,19 @@ class Monitor:
         self.level[idx] = -1
 
     def features(self, m: wire.Motor):
-        """(features, raw RMS, class probabilities) per sample of one accepted message, as lists: one
-        sample on the per-sample path (plain floats), a batch on the bank's block path with one
-        classifier call (bit-for-bit the same features, monitor/pipeline.py). `features_of` does the
-        same for the messages of many thrusters at once."""
-        bank, clf = self.bank, self.classifier
+        """(features, raw RMS, class probabilities) per sample of one accepted message, as lists
+        (`features_of` for this thruster alone)."""
+        return features_of([self], [m])[0]
+
+    def _one_sample(self, m: wire.Motor):
+        """`features` of a one-sample message on the per-sample path: plain floats, no numpy (bit-for-bit
+        the block path's numbers, monitor/pipeline.py)."""
         ta = time.perf_counter_ns()
-        if m.n == 1:
-            a, b, c, w = m.rows[0]
-            FS = [bank.update(self.row, (a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)]
-            RMS = (bank.last_value("i_rms_raw"),)
-            tb = time.perf_counter_ns()
-            PS = [clf.predict_proba_one(FS[0])]
-        else:
-            X = m.array()
-            out = bank.update_block(X[None, :, :3], X[None, :, 3], np.full((1, m.n), 1.0 if m.mode == "adverse" else 0.0),
-                                    rows=(self.row,), extra=("i_rms_raw",),
-                                    acc_z=None if m.mru is None else np.array([[r[0] for r in m.mru]]))[0]
-            FS, RMS = out[:, :-1].tolist(), out[:, -1].tolist()
-            tb = time.perf_counter_ns()
-            PS = clf.predict_proba(out[:, :-1]).tolist()
+        a, b, c, w = m.rows[0]
+        FS = [self.bank.update(self.row, (a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)]
+        RMS = (self.bank.last_value("i_rms_raw"),)
+        tb = time.perf_counter_ns()
+        PS = [self.classifier.predict_proba_one(FS[0])]
         self.stage_ns["features"] += tb - ta
         self.stage_ns["classifier"] += time.perf_counter_ns() - tb
         return FS, RMS, PS
@@ -699,17 +692,17 @@ class Monitor:
 
 
 def features_of(mons: list, msgs: list) -> list:
-    """`Monitor.features` for accepted messages of distinct thrusters of one bank at once: messages of
-    the same length go through the bank as one block (rows: their thrusters) and the classifier as one
-    matrix; a lone message takes its monitor's own path. -> (FS, RMS, PS) per message, in order. The
-    block's time is shared out equally among its messages."""
+    """(features, raw RMS, class probabilities) per sample, as lists, for accepted messages of distinct
+    thrusters of one bank: messages of the same length go through the bank as one block (rows: their
+    thrusters) and the classifier as one matrix; a lone one-sample message takes the per-sample path.
+    -> (FS, RMS, PS) per message, in order. A block's time is shared out equally among its messages."""
     out = [None] * len(msgs)
     groups: dict = {}
     for i, (mon, m) in enumerate(zip(mons, msgs)):
         groups.setdefault((m.n, m.mru is not None), []).append(i)
     for (n, mru), idx in groups.items():
-        if len(idx) == 1:
-            out[idx[0]] = mons[idx[0]].features(msgs[idx[0]])
+        if n == 1 and len(idx) == 1:
+            out[idx[0]] = mons[idx[0]]._one_sample(msgs[idx[0]])
             continue
         ta = time.perf_counter_ns()
         first = mons[idx[0]]
@@ -940,8 +933,8 @@ def run(a) -> dict:
         session.close()
         raise
     props = dict(getattr(a, "recording_property", None) or [])
-    served = ",".join(names) if names else f"{chunk} (discovered)"
-    rec_name = " ".join([f"{a.vessel} {served}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
+    served = [f"{match} (discovered)"] if match else names     # what the recording says this process serves
+    rec_name = " ".join([f"{a.vessel} {','.join(served)}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
     rec = _recorder(a, float(mcfg["recording_segment"]), [f"{a.vessel}/{n}" for n in names], rec_name)
     ignored = {"unserved": 0, "over_capacity": 0}
 
@@ -955,15 +948,15 @@ def run(a) -> dict:
         mon.publish_state = net.publisher(session, keys["state"], "telemetry").put
         if rec is not None:
             if k == 0:
-                for prop, values in recording_properties(a, mon, [f"{match} (discovered)"] if match else names,
-                                                         sid).items():
+                for prop, values in recording_properties(a, mon, served, sid).items():
                     rec.set_property(prop, values)
             mon.attach_recorder(rec, f"{a.vessel}/{name}")
             if match:                              # a tab for it in the viewer
                 from monitor.recording import default_blueprint
                 rec.send_blueprint(default_blueprint([f"{a.vessel}/{m.name}" for m in mons + [mon]]))
         mons.append(mon)
-        names.append(name) if match else None
+        if match:
+            names.append(name)
         hb_pubs.append(net.publisher(session, keys["heartbeat"], "control"))
         tokens.append(session.liveliness().declare_token(keys["alive"] + "/monitor"))
         index[keys["motor"]], index[keys["truth"]] = (0, k), (1, k)

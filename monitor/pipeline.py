@@ -595,16 +595,14 @@ class FeaturePipeline:
     def __init__(self, settings: PipelineSettings | None = None):
         self.bank = PipelineBank(settings, 1)
         self.settings = self.bank.settings
-        self._rms = self.bank.names.index("i_rms_raw")
         self.update = functools.partial(self.bank.update, 0)   # the method below, without a Python frame
 
     @property
     def last_rms(self) -> float:
         """The raw rolling RMS [A] of the last sample (before the Kalman filter)."""
-        vals = self.bank._last[0]
-        if not vals:
+        if not self.bank._last[0]:
             return 0.0
-        v = vals[self._rms]
+        v = self.bank.last_value("i_rms_raw")
         return v if type(v) is float else float(np.asarray(v).reshape(-1)[-1])   # after update_block: its last
 
     def update(self, i_abc, speed_rpm: float, mode="normal", acc_z: float = 0.0) -> tuple:

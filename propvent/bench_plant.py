@@ -24,9 +24,9 @@ def main(a):
     sums = simulate_parallel(config.plant_params(), conds, a.duration, a.rate, a.sea, a.seed, jobs=a.jobs,
                              switching=False, reduce=_summary)
     wall = time.perf_counter() - t0
-    if sum(s["samples"] for s in sums) != len(conds) * round(a.duration * a.rate):
-        raise RuntimeError(f"bench-plant: {sum(s['samples'] for s in sums)} samples simulated, expected "
-                           f"{len(conds) * round(a.duration * a.rate)}")
+    got, expected = sum(s["samples"] for s in sums), len(conds) * round(a.duration * a.rate)
+    if got != expected:
+        raise RuntimeError(f"bench-plant: {got} samples simulated, expected {expected}")
     res = {"conditions": len(conds), "sim_seconds_each": a.duration, "rate_hz": a.rate, "sea": a.sea,
            "wall_s": round(wall, 2), "realtime_factor_aggregate": round(len(conds) * a.duration / wall, 1),
            "target": ">= 1000x (32 x 600 s in <= 19 s)", "cpus": os.cpu_count(), "jobs": a.jobs,

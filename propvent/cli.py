@@ -67,8 +67,9 @@ def positive_list(kind):
 
 
 def key_chunk(text: str) -> str:
-    """One key-expression chunk for --match ('*', 'pod1$*'): no '/', at most 64 characters."""
-    if not text or "/" in text or len(text) > 64 or not text.isprintable() or " " in text:
+    """One key-expression chunk for --match ('*', 'pod1$*'): no '/', as long as a thruster name at most."""
+    from core import wire
+    if not text or "/" in text or len(text) > wire.MAX_NAME or not text.isprintable() or " " in text:
         raise argparse.ArgumentTypeError(f"{text!r}: one key-expression chunk ('*', 'pod$*'), without '/'")
     return text
 

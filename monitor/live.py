@@ -39,6 +39,7 @@ import math
 import os
 import queue
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -47,7 +48,7 @@ import numpy as np
 from core.constants import FULL, MODES, STATE_SHORT, WARMING, state_known_at_once
 from core.series import Histogram
 from monitor.classifier import Classifier
-from monitor.model_file import check_trigger, load_model, settings_for, shipped_name
+from monitor.model_file import check_pipeline, check_trigger, load_model, settings_for, shipped_name
 from monitor.pipeline import PipelineBank, PipelineSettings
 from monitor.stream_guard import FloodBudget, StreamGuard
 from monitor.strategy import make_strategy
@@ -94,7 +95,11 @@ class Monitor:
         bank, row: the feature pipeline this thruster's filters live in, as its row `row` (the thrusters
         of one process share one bank, so `features_of` runs their messages as one block); default a
         bank of its own."""
-        booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
+        if isinstance(model_path, tuple):    # (booster, manifest, path) already read (Prepared): checked, not re-read
+            booster, self.manifest, self.model_path = model_path
+            check_pipeline(self.manifest, settings or settings_for(self.manifest), self.model_path.with_suffix(".json"))
+        else:
+            booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
         self.settings = settings or settings_for(self.manifest)
         self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
         self.classifier = classifier or Classifier(booster)
@@ -951,42 +956,113 @@ def human_summary(s: dict) -> str:
     return "\n".join(lines)
 
 
-def run(a) -> dict:
+class Prepared:
+    """What a monitor process needs before it talks to anyone: the model read and checked, the trigger,
+    the compiled classifier and the filters designed (1-3 s of a cold start; ~10-30 s once per new model
+    for the compile). `--supervise` keeps it in a parent process and forks each monitor incarnation from
+    it, so a restart skips all of it (monitor/supervisor.py)."""
+
+    def __init__(self, a):
+        self.rt = config.load("runtime.toml")
+        match = getattr(a, "match", None)
+        self.names = [] if match else (getattr(a, "names", None) or wire.thruster_names(a.thruster, a.thrusters))
+        mcfg = self.rt["monitor"]
+        self.capacity = (getattr(a, "max_thrusters", None) or int(mcfg["max_thrusters"])) if match else len(self.names)
+        # the model is checked before any network I/O, so a wrong model fails fast and clearly
+        self.booster, self.manifest, self.model_path = load_model(a.model)    # a.model None: the shipped model
+        self.loaded = (self.booster, self.manifest, self.model_path)           # each thruster's Monitor: not re-read
+        self.settings = settings_for(self.manifest)
+        self.trigger = None
+        trigger_booster = None
+        if a.strategy == "horizon":    # the trigger model of the same feature set, checked before any I/O too
+            trigger_booster, thr, _ = check_trigger(a.trigger_model or shipped_name("horizon", self.settings.variant),
+                                                    self.settings)
+        self.classifier = Classifier(self.booster)               # built once (compiled: ~10-30 s for a new model)
+        if trigger_booster is not None:
+            self.trigger = (Classifier(trigger_booster), thr)
+        self.bank = PipelineBank(self.settings, max(1, self.capacity))    # every thruster's filters: one row each
+        self.warmup_s = self.settings.warmup_seconds     # the filter design behind it, cached for every Monitor
+        if getattr(a, "rerun", None):
+            import rerun  # noqa: F401 - its import (~0.7 s) out of a supervised restart's path
+
+
+class Heartbeat:
+    """The monitor's heartbeat, sent from its own thread at `heartbeat_rate` while the processing loop
+    proves it is alive: the loop calls `loop_alive()` every time round (at least every 20 ms when idle),
+    and the thread sends only while the last of those is younger than `[monitor] loop_stall`. A busy
+    host that delays one pass of the loop no longer silences the heartbeat (issue 20 item 4: 92 spurious
+    fail-safes in 120 s with the heartbeat sent from the loop itself, two busy loops beside it); a hung
+    loop still stops it (after loop_stall), and a killed or frozen process stops it at once. Per
+    thruster, `allowed(k)` (the stream is neither contested nor blind) is asked at each beat."""
+
+    def __init__(self, sid: int, period_s: float, loop_stall_s: float, pubs: list, allowed):
+        self.sid, self.period, self.stall_ns = sid, float(period_s), int(float(loop_stall_s) * 1e9)
+        self.pubs, self.allowed = pubs, allowed
+        self.loop_ns = time.monotonic_ns()
+        self.seq = 0
+        self.withheld = 0          # beats not sent because the loop had stalled
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
+
+    def loop_alive(self) -> None:
+        self.loop_ns = time.monotonic_ns()
+
+    def start(self) -> "Heartbeat":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=1.0)
+
+    def beat(self) -> None:
+        ns = time.monotonic_ns()
+        if ns - self.loop_ns > self.stall_ns:
+            self.withheld += 1
+            return
+        self.seq += 1
+        hb = wire.heartbeat(self.sid, self.seq)
+        for k, p in enumerate(list(self.pubs)):
+            if self.allowed(k, ns):
+                p.put(hb)
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            try:
+                self.beat()
+            except Exception as e:   # a closed session at shutdown; never a reason to die loudly
+                if not self._stop.is_set():
+                    log.warning("heartbeat: %r", e)
+            next_t = max(next_t + self.period, time.monotonic() - self.period)
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+
+def run(a, prep: Prepared | None = None) -> dict:
     """The Zenoh loop. One Monitor per thruster, one incarnation id per process; stops on a signal,
-    --duration or (if given) --idle-timeout, never because the plant or the router went away."""
+    --duration or (if given) --idle-timeout, never because the plant or the router went away.
+    prep: what was prepared before (a supervisor's copy); None: prepared here."""
     import zenoh
+    prep = prep or Prepared(a)
     match = getattr(a, "match", None)
-    names = [] if match else (getattr(a, "names", None) or wire.thruster_names(a.thruster, a.thrusters))
-    rt = config.load("runtime.toml")
+    names = list(prep.names)
+    rt = prep.rt
     mcfg, wd = rt["monitor"], rt["watchdog"]
-    capacity = (getattr(a, "max_thrusters", None) or int(mcfg["max_thrusters"])) if match else len(names)
+    capacity = prep.capacity
     # one key expression per process (one subscriber per topic: per-key subscribers cost a Python thread
     # and ~3.7 us of CPU per sample each at 40 thrusters, one wildcard ~1 us): the thruster's own key, the
     # vessel's `*` (several thrusters; the messages of others are dropped unread), or --match's
     chunk = match or (names[0] if len(names) == 1 else "*")
     stop = {"flag": False, "dump": False}
     decimate = config.load("strategy.toml")["switching"]["decimate_state"]
-    # the model is checked before any network I/O, so a wrong model fails fast and clearly; the session
-    # opens before the classifier is built, so clients can connect while a new model compiles (~10-30 s once)
-    booster, manifest, model_path = load_model(a.model)    # a.model None: the shipped model
-    settings = settings_for(manifest)
-    trigger = trigger_booster = None
-    if a.strategy == "horizon":    # the trigger model of the same feature set, checked before any I/O too
-        trigger_booster, thr, _ = check_trigger(a.trigger_model or shipped_name("horizon", settings.variant), settings)
+    model_path, settings, classifier, trigger, bank = prep.model_path, prep.settings, prep.classifier, prep.trigger, prep.bank
     session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
     sid = wire.new_id()
     log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
     mons: list[Monitor] = []
     index: dict = {}             # motor / truth key -> (kind, thruster)
     hb_pubs, tokens = [], []
-    try:
-        classifier = Classifier(booster)               # built once (compiled: ~10-30 s for a new model)
-        if trigger_booster is not None:
-            trigger = (Classifier(trigger_booster), thr)
-        bank = PipelineBank(settings, max(1, capacity))    # every thruster's filters: one row each
-    except BaseException:
-        session.close()
-        raise
     props = dict(getattr(a, "recording_property", None) or [])
     served = [f"{match} (discovered)"] if match else names     # what the recording says this process serves
     rec_name = " ".join([f"{a.vessel} {','.join(served)}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
@@ -998,7 +1074,7 @@ def run(a) -> dict:
         """Serve one more thruster: its Monitor (row k of the bank), publishers and liveliness token."""
         k = len(mons)
         keys = {t: wire.key(a.prefix, a.vessel, name, t) for t in ("motor", "truth", "cmd", "state", "heartbeat", "alive")}
-        mon = Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, classifier=classifier, sid=sid,
+        mon = Monitor(prep.loaded, a.strategy, None, settings, decimate_state=decimate, classifier=classifier, sid=sid,
                       name=name, trigger=trigger, log_every=log_every, bank=bank, row=k)
         mon.publish_cmd = net.publisher(session, keys["cmd"], "control").put
         mon.publish_state = net.publisher(session, keys["state"], "telemetry").put
@@ -1072,8 +1148,10 @@ def run(a) -> dict:
     t_start = time.monotonic()
     cpu0 = time.process_time()
     last_data = None
-    hb_seq = 0
-    next_hb = next_sec = time.monotonic()
+    next_sec = time.monotonic()
+    # contested or blind: no heartbeat for that thruster, so the drive falls back
+    heartbeat = Heartbeat(sid, hb_period, float(mcfg["loop_stall"]), hb_pubs,
+                          lambda k, ns: not (mons[k].guard.contested(ns) or mons[k].guard.blind(ns))).start()
     status_every = float(mcfg["status_every"])
     next_status, status_t, status_n = t_start + status_every, t_start, 0
 
@@ -1081,7 +1159,7 @@ def run(a) -> dict:
         wall = max(1e-9, time.monotonic() - t_start)
         summaries = [m.summary(final) for m in mons]
         if not summaries:        # --match and nothing discovered: an idle thruster's zeros
-            summaries = [Monitor(a.model, a.strategy, None, settings, classifier=classifier, bank=bank,
+            summaries = [Monitor(prep.loaded, a.strategy, None, settings, classifier=classifier, bank=bank,
                                  row=0, trigger=trigger).summary(final)]
         summary = dict(summaries[0])
         summary["cpu_percent"] = 100.0 * (time.process_time() - cpu0) / wall
@@ -1155,14 +1233,7 @@ def run(a) -> dict:
                     mons[index[key][1]].end_stream("plant liveliness token gone")
                 if key in index:
                     mons[index[key][1]].guard.plant_token(came, time.monotonic_ns(), psid)
-            if now >= next_hb:   # from this loop, so a hung loop stops the heartbeat and the plant falls back
-                hb_seq += 1
-                hb = wire.heartbeat(sid, hb_seq)
-                ns = time.monotonic_ns()
-                for p, m in zip(hb_pubs, mons):
-                    if not (m.guard.contested(ns) or m.guard.blind(ns)):   # the drive falls back
-                        p.put(hb)
-                next_hb = max(next_hb + hb_period, now - hb_period)
+            heartbeat.loop_alive()   # the heartbeat thread sends while this loop keeps coming round
             if now >= next_sec:
                 next_sec = now + 1.0
                 ns = time.monotonic_ns()
@@ -1187,9 +1258,11 @@ def run(a) -> dict:
             items.append(item)
         handle_items(mons, route(items), failed)
     finally:
+        heartbeat.stop()
         for m in mons:
             m.flush_log()
         summary = summarize(final=True)
+        summary["heartbeats_withheld"] = heartbeat.withheld
         for t in tokens:
             t.undeclare()
         for s in subs:
@@ -1232,9 +1305,18 @@ def main(a) -> int:
     if a.listen is None and a.connect is None:
         a.connect = config.load("runtime.toml")["zenoh"]["default_endpoint"]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s monitor %(levelname)s %(message)s")
-    summary = run(a)
-    if a.json != "-":
-        print(human_summary(summary), flush=True)
-    if a.json:
-        config.write_json(a.json, {"monitor": summary})
-    return 0
+    prep = Prepared(a)
+
+    def serve() -> int:
+        summary = run(a, prep)
+        if a.json != "-":
+            print(human_summary(summary), flush=True)
+        if a.json:
+            config.write_json(a.json, {"monitor": summary})
+        return 0
+    if not getattr(a, "supervise", False):
+        return serve()
+    from monitor.supervisor import supervise
+    mcfg = prep.rt["monitor"]
+    log.info("supervising: each monitor incarnation is forked from this prepared process, a dead one restarted")
+    return supervise(serve, float(mcfg["restart_crash_window"]), float(mcfg["restart_max_backoff"]))

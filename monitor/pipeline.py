@@ -148,10 +148,17 @@ def kalman_settle_seconds(settings: "PipelineSettings", residual: float = 1e-3) 
     """Time [s] for the slower Kalman filter's start-up error to fall to `residual` of itself. At the
     steady-state gain k the error obeys e+ = (I - k H) F e; it shrinks per sample by the spectral radius
     of that matrix (for these designs a complex pair of modulus sqrt(1 - k0), ~0.986: ~0.5 s to 1e-3 at
-    1 kHz) [calc]. Not a manifest value: the last bits of eigvals do not matter here."""
-    dt = 1.0 / settings.sample_rate
+    1 kHz) [calc]. Not a manifest value: the last bits of eigvals do not matter here. Cached (0.3 s per
+    call on this VM: the filter design), so each thruster's monitor does not pay it again."""
+    return _settle_seconds(settings.sample_rate, settings.speed_q, settings.speed_r, settings.current_q,
+                           settings.current_r, residual)
+
+
+@functools.lru_cache(maxsize=16)
+def _settle_seconds(rate, speed_q, speed_r, current_q, current_r, residual) -> float:
+    dt = 1.0 / rate
     worst = 0.0
-    for q, r in ((settings.speed_q, settings.speed_r), (settings.current_q, settings.current_r)):
+    for q, r in ((speed_q, speed_r), (current_q, current_r)):
         F, k = design_kalman(dt, q, r)
         A = (np.eye(2) - np.outer(k, [1.0, 0.0])) @ F
         radius = float(np.abs(np.linalg.eigvals(A)).max())

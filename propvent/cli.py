@@ -330,6 +330,10 @@ def _monitor(p, rt):
     p.add_argument("--max-thrusters", type=positive_int, default=rt["monitor"]["max_thrusters"], metavar="K",
                    help="with --match: serve at most this many thrusters; further ones are counted, not served "
                         "(configs/runtime.toml [monitor] max_thrusters)")
+    p.add_argument("--supervise", action="store_true",
+                   help="prepare once (model, classifier, filters), then fork each monitor incarnation from this process "
+                        "and restart a dead one at once: ~0.2 s to the first heartbeat instead of a cold start's 3-9 s "
+                        "(monitor/supervisor.py; for deployments and the drill)")
     p.add_argument("--receive", choices=("block", "spin"), default=rt["monitor"]["receive"],
                    help="block: wait for samples; spin: poll without sleeping (lowest latency, one busy core)")
     p.add_argument("--rerun-decimate", type=positive_int, default=rt["monitor"]["recording_decimate"], metavar="K",

@@ -18,6 +18,9 @@ def test_short_drill_meets_its_targets(tmp_path, small_model):
     assert res["failsafe_ms"] and all(x < float("inf") for x in res["failsafe_ms"])     # the plant fell back
     for kind in ("monitor", "plant", "router"):
         assert res["recovery_s"][kind] and all(x < float("inf") for x in res["recovery_s"][kind]), kind
+    # the drill's monitor is supervised: a killed incarnation is forked again (issue 20 item 4)
+    assert res["monitor_restart_to_heartbeat_s"] and all(x < float("inf") for x in res["monitor_restart_to_heartbeat_s"])
+    assert res["monitor_heartbeat_to_decision_s"] and all(x < float("inf") for x in res["monitor_heartbeat_to_decision_s"])
     # every segment but the one the killed monitor was writing verifies
     assert res["segments_verified"] >= res["segments"] - 1 >= 1
     assert "| commands applied from invalid or unauthorised input | 0 | 0 | yes |" in r.stdout

@@ -17,8 +17,8 @@ the drill:
 It writes drill.json and drill.md under --out and prints the table.
 
 Layout: orchestration.py (processes, schedule, faults), attacks.py (the hostile messages and
-commands), watch.py (the observer), scoring.py (figures and targets), report.py (drill.md),
-__main__.py (the drill's router as its own process).
+commands), watch.py (the observer), scoring.py (figures and targets), report.py (drill.md);
+the router is `propvent router` (propvent/router.py), the product's own.
 """
 from __future__ import annotations
 

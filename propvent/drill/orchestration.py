@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import signal
 import subprocess
@@ -47,6 +48,8 @@ class Drill:
         self.creds["monitor"] = self.creds["monitor1"]
         self.ep = f"tcp/127.0.0.1:{net.free_port()}"
         self.model = check_model(a.model)[0]
+        from monitor.model_file import load_model, settings_for
+        self.warmup_s = settings_for(load_model(self.model)[1]).warmup_seconds   # a restarted monitor's first decision
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs = {}
         self.rng = random.Random(0)
@@ -54,7 +57,9 @@ class Drill:
         self.faults: dict[str, int] = {}
         self.failsafe_ms: list[float] = []
         self.recovery: dict[str, list[float]] = {"monitor": [], "plant": [], "router": []}
-        self.monitor_ready_s: list[float] = []
+        self.monitor_ready_s: list[float] = []         # kill -9 of an incarnation to the next one's first heartbeat
+        self.monitor_decision_s: list[float] = []      # that first heartbeat to its first decision past the warm-up
+        self.monitor_cold_start_s: float | None = None  # the supervisor's start to the first heartbeat
         self.crashes: list[str] = []
         self.bad_sent = self.bad_counted = 0
         self.blocked_sent = self.blocked_counted = 0
@@ -76,13 +81,16 @@ class Drill:
         log = open(self.out / f"{role}.log", "a")
         self.logs[role] = log
         if role == "router":
-            cmd = [sys.executable, "-m", "propvent.drill", "router", self.ep, self.creds["dictionary"], self.prefix,
-                   self.creds["acl"]]
+            # the product's own router (a cold start of ~0.3 s of imports, not the drill's ~2 s)
+            cmd = propvent_cmd("router", "--listen", self.ep, "--passwords", self.creds["dictionary"],
+                               "--prefix", self.prefix, "--acl", self.creds["acl"])
         elif role == "monitor":
             # identify: the drive spends most of a ventilating run in adverse mode, so every fault strikes
             # with commands flowing and the fail-safe has a mode to fall back from (the drill judges the
             # command path, not the switching strategy)
-            cmd = propvent_cmd("monitor", "--model", str(self.model), "--strategy", "identify",
+            # --supervise: what a deployment runs (a killed incarnation is forked again from the prepared
+            # supervisor, monitor/supervisor.py); the faults strike the incarnation (_monitor_pid)
+            cmd = propvent_cmd("monitor", "--supervise", "--model", str(self.model), "--strategy", "identify",
                                "--thrusters", str(self.a.thrusters),
                                "--connect", self.ep, "--zenoh-config", self.creds["monitor"], "--json",
                                "--summary-json", str(self.work / "monitor.json"),
@@ -93,6 +101,19 @@ class Drill:
                                "--summary-json", str(self.work / "sim.json"))
         self.procs[role] = subprocess.Popen(cmd, stdout=log, stderr=log, text=True)
         return time.monotonic()
+
+    def _monitor_pid(self, timeout: float = 30.0) -> int:
+        """The monitor incarnation's pid: the supervisor's child (the supervisor itself until it has forked)."""
+        sup = self.procs["monitor"].pid
+        end = time.monotonic() + timeout
+        while True:
+            try:
+                kids = Path(f"/proc/{sup}/task/{sup}/children").read_text().split()
+            except OSError:
+                kids = []
+            if kids or time.monotonic() > end:
+                return int(kids[0]) if kids else sup
+            time.sleep(0.01)
 
     def _alive_check(self):
         for role, p in self.procs.items():
@@ -138,7 +159,7 @@ class Drill:
 
     def _memory(self):
         for role, p in self.procs.items():
-            m = _rss_mb(p.pid)
+            m = _rss_mb(self._monitor_pid(0.0) if role == "monitor" else p.pid)
             if m is not None:
                 self.memory[role].append((round(time.monotonic() - self.t0, 1), p.pid, round(m, 1)))
 
@@ -338,37 +359,50 @@ class Drill:
 
     def freeze_monitor(self):
         adv = self._wait_adverse(self.d["cycle"] / 10)
-        p = self.procs["monitor"]
+        pid = self._monitor_pid()
         t = time.monotonic()
-        p.send_signal(signal.SIGSTOP)
+        os.kill(pid, signal.SIGSTOP)
         self.faults["freeze monitor (SIGSTOP 1 s)"] = self.faults.get("freeze monitor (SIGSTOP 1 s)", 0) + 1
         if adv:
             self.failsafe_ms += self._failsafe_time(t, adv, 1.0)
         else:
             self.notes.append("freeze: no thruster was adverse; fail-safe not timed")
         time.sleep(max(0.0, t + 1.0 - time.monotonic()))
-        p.send_signal(signal.SIGCONT)
+        os.kill(pid, signal.SIGCONT)
         self._sleep(2.0)
 
     def kill_monitor(self):
+        """kill -9 the monitor incarnation; its supervisor forks the next. Timed: the fail-safe, the new
+        incarnation's first heartbeat after the kill (the drive obeys again), states flowing after that,
+        and its first decision past the warm-up its windows need."""
         adv = self._wait_adverse(self.d["cycle"] / 10)
         self.mon_final.append(self._snapshot("monitor"))
+        old = self.watch.hb[0] if self.watch.hb else None
+        pid = self._monitor_pid()
         t = time.monotonic()
-        self._kill("monitor")
+        os.kill(pid, signal.SIGKILL)
+        self.faults["kill -9 monitor"] = self.faults.get("kill -9 monitor", 0) + 1
         if adv:
             self.failsafe_ms += self._failsafe_time(t, adv)
         else:
             self.notes.append("monitor kill: no thruster was adverse; fail-safe not timed")
-        t_start = self._start("monitor")
-        while time.monotonic() < t_start + 60 and not (self.watch.hb and self.watch.hb[1] > t_start):
+        new = lambda: next((s for s, t0 in list(self.watch.hb_first.items()) if s != old and t0 > t), None)  # noqa: E731
+        while time.monotonic() < t + 60 and new() is None:
             time.sleep(0.01)
-        if self.watch.hb and self.watch.hb[1] > t_start:
-            ready = self.watch.hb[1]
-            self.monitor_ready_s.append(ready - t_start)
-            done = self._wait_states(ready, monitor_sid=self.watch.hb[0])
-            self.recovery["monitor"].append(math.inf if done is None else done - ready)
-        else:
+        sid = new()
+        if sid is None:
             self.recovery["monitor"].append(math.inf)
+            self.monitor_ready_s.append(math.inf)
+            return
+        ready = self.watch.hb_first[sid]
+        self.monitor_ready_s.append(ready - t)
+        done = self._wait_states(ready, monitor_sid=sid)
+        self.recovery["monitor"].append(math.inf if done is None else done - ready)
+        end = time.monotonic() + 60
+        while time.monotonic() < end and self.watch.first_decision(sid) is None:
+            time.sleep(0.05)
+        first = self.watch.first_decision(sid)
+        self.monitor_decision_s.append(math.inf if first is None else first - ready)
         self._sleep(2.0)
 
     def kill_plant(self):
@@ -412,10 +446,12 @@ class Drill:
         self.pub_plant = {(n, t): net.publisher(self.session_plant, key(n, t)) for n in self.names for t in ("motor", "truth")}
         self.pub_obs = {(n, t): net.publisher(self.session_obs, key(n, t)) for n in self.names for t in ("motor", "truth", "cmd")}
         self.pub_mon = {(n, "cmd"): net.publisher(self.session_mon, key(n, "cmd"), "control") for n in self.names}
-        self._start("monitor")
+        t_cold = self._start("monitor")
         self._start("plant")
         if self._wait_states(0.0, timeout=120) is None:
             raise RuntimeError(f"the monitor's states never flowed; see {self.out}/monitor.log and sim.log")
+        if self.watch.hb_first:
+            self.monitor_cold_start_s = min(self.watch.hb_first.values()) - t_cold
         self.t0 = time.monotonic()
         self._sleep(3.0)
         self._memory()

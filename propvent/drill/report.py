@@ -17,7 +17,7 @@ def markdown(r) -> str:
     lines += ["", "## Faults injected", "", "| kind | count |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in sorted(r["faults"].items())]
     lines += ["", f"Fail-safe times (ms): {fs}", f"Plant's own detection delays (ms): {r['plant_failsafe_detect_ms']}",
-              f"Recovery (s): {rec}", f"Monitor start to first heartbeat (s): {r['monitor_start_to_ready_s']}",
+              f"Recovery (s): {rec}", f"Monitor restart to first heartbeat (s): {r['monitor_restart_to_heartbeat_s']}",
               f"Commands the plant rejected: {r['commands_rejected_by_plant']}; plant fail-safes: {r['plant_failsafes']}"]
     ins = r.get("insider")
     if ins:

@@ -5,6 +5,7 @@ import threading
 import time
 
 from core import config, wire
+from core.constants import WARMING
 from monitor.stream_guard import StreamGuard
 
 
@@ -23,6 +24,8 @@ class Watch:
         self.state = {n: None for n in names}       # (monitor sid, plant sid, t, the mode the monitor wants)
         self.wanted_adverse = {n: 0.0 for n in names}   # when a state last said the monitor wants adverse
         self.hb = None                              # (monitor sid, t)
+        self.hb_first: dict = {}                    # monitor sid -> its first heartbeat's arrival
+        self.decided: dict = {}                     # (monitor sid, thruster) -> its first state past the warm-up
         self.mode_changes: list = []                # (t, name, mode)
         self.lock = threading.Lock()
         self.subs = [session.declare_subscriber(wire.key(prefix, vessel, "*", t), cb) for t, cb in
@@ -66,12 +69,15 @@ class Watch:
             return
         n, t = self._name(s), time.monotonic()
         self.state[n] = (st["sid"], st["plant_sid"], t, st["mode"])
+        if st["state"] != WARMING:
+            self.decided.setdefault((st["sid"], n), t)
         if st["mode"] != "normal":
             self.wanted_adverse[n] = t
 
     def _on_hb(self, s):
         try:
             self.hb = (wire.decode_heartbeat(s.payload.to_bytes())["sid"], time.monotonic())
+            self.hb_first.setdefault(self.hb[0], self.hb[1])
         except wire.WireError:
             pass
 
@@ -88,3 +94,8 @@ class Watch:
     def close(self):
         for s in self.subs:
             s.undeclare()
+
+    def first_decision(self, monitor_sid) -> float | None:
+        """When every thruster had a state past the warm-up from that monitor incarnation (None: not yet)."""
+        ts = [self.decided.get((monitor_sid, n)) for n in self.names]
+        return None if None in ts else max(ts)

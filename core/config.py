@@ -88,9 +88,10 @@ def models_dir() -> Path:
     return Path(env) if env else packaged_models_dir()
 
 
-def default_model_name() -> str:
-    """The model every command uses by default (configs/training.toml [default_model] name)."""
-    return load("training.toml")["default_model"]["name"]
+def default_model_name(mru: bool = False) -> str:
+    """The model every command uses by default (configs/training.toml [default_model] name); mru: the one
+    the live monitor runs without --model on a stream that carries the MRU channel ([default_model] with_mru)."""
+    return load("training.toml")["default_model"]["with_mru" if mru else "name"]
 
 
 def model_path(name_or_path: str | os.PathLike | None = None) -> Path:

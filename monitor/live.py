@@ -76,6 +76,45 @@ def ring_write(ring: array.array, k0: int, values: bytes) -> None:
         ring[:k0 + n - H] = array.array("b", values[H - k0:])
 
 
+class Chain:
+    """One model set a monitor process can run: the states model, the pipeline settings of its feature
+    set, for the horizon strategy the trigger of the same feature set, and (after `build`) their
+    classifiers and one bank of filters with a row per thruster. Checked at construction (before any
+    network I/O); `build` compiles the classifiers (~10-30 s once per new model)."""
+
+    def __init__(self, model, strategy: str, capacity: int, trigger_model=None):
+        self.booster, self.manifest, self.model_path = load_model(model)    # model None: the shipped drive model
+        self.settings = settings_for(self.manifest)
+        self.needs_mru = "acc_z_stern" in self.settings.inputs
+        self.trigger_booster = self.threshold = self.trigger_path = None
+        if strategy == "horizon":    # the trigger model of the same feature set
+            self.trigger_path = trigger_model or shipped_name("horizon", self.settings.variant)
+            self.trigger_booster, self.threshold, _ = check_trigger(self.trigger_path, self.settings)
+        self.capacity = max(1, int(capacity))
+        self.classifier = self.trigger = self.bank = None
+
+    def build(self) -> "Chain":
+        self.classifier = Classifier(self.booster)
+        if self.trigger_booster is not None:
+            self.trigger = (Classifier(self.trigger_booster), self.threshold)
+        self.bank = PipelineBank(self.settings, self.capacity)
+        return self
+
+
+def stream_chains(strategy: str, capacity: int) -> dict:
+    """The monitor without --model: the model its stream supports, "mru" (configs/training.toml
+    [default_model] with_mru) when the stream carries the MRU channel, "drive" ([default_model] name)
+    otherwise; each with the trigger of its feature set."""
+    return {"mru": Chain(config.default_model_name(mru=True), strategy, capacity),
+            "drive": Chain(None, strategy, capacity)}
+
+
+def chain_text(chains: dict) -> str:
+    """How the model is chosen, for logs and the recording."""
+    return (f"by stream: {config.shown(chains['mru'].model_path)} when it carries the MRU channel, else "
+            f"{config.shown(chains['drive'].model_path)}")
+
+
 class Monitor:
     """One thruster's monitor. Transport-free core: `process(payload)` for motor messages,
     `on_truth(payload)` for truth, `tick(now_ns)` for time-driven work; `run()` adds the Zenoh loop."""
@@ -83,7 +122,8 @@ class Monitor:
     def __init__(self, model_path, strategy="predict", recorder=None, settings: PipelineSettings | None = None,
                  publish_cmd=None, publish_state=None, decimate_state=10, classifier: Classifier | None = None,
                  sid: int | None = None, name: str = "", trigger=None, entity: str | None = None,
-                 log_every: int | None = None, bank: PipelineBank | None = None, row: int = 0):
+                 log_every: int | None = None, bank: PipelineBank | None = None, row: int = 0,
+                 chains: dict | None = None):
         """classifier: one already built from the same model (the monitors of one process share it:
         it is stateless between calls), else built here. sid: the monitor incarnation's id (one per
         process, in every command, state and heartbeat). settings: the pipeline's (default: the
@@ -93,7 +133,14 @@ class Monitor:
         k-th sample of the dense series (default configs/runtime.toml [monitor] recording_decimate).
         bank, row: the feature pipeline this thruster's filters live in, as its row `row` (the thrusters
         of one process share one bank, so `features_of` runs their messages as one block); default a
-        bank of its own."""
+        bank of its own. chains: {"mru": Chain, "drive": Chain}, built (`stream_chains`): the model follows
+        the stream (the MRU model while the stream carries the MRU channel; a dropout continues on the
+        drive-only model after its warm-up); model_path, settings, classifier, trigger and bank then come
+        from the chain in use (the drive one until a stream starts)."""
+        self.chains, self.chain = chains, None
+        if chains is not None:
+            c = chains["drive"]
+            model_path, settings, classifier, trigger, bank = c.model_path, c.settings, c.classifier, c.trigger, c.bank
         booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
         self.settings = settings or settings_for(self.manifest)
         self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
@@ -121,7 +168,7 @@ class Monitor:
         self.log_every = max(1, int(log_every if log_every is not None else mcfg["recording_decimate"]))
         self.counts = {"samples": 0, "messages": 0, "lost": 0, "gaps": 0, **dict.fromkeys(BAD, 0), "streams": 0,
                        "stream_ends": 0, "commands": 0, "resends": 0, "truth_messages": 0, "truth_early": 0,
-                       "contested": 0}
+                       "contested": 0, "mru_dropouts": 0}
         self.stage_ns = dict.fromkeys(STAGES, 0)
         # evaluation history in rings indexed by seq % H (bounded, O(1) per sample): valid for the
         # window newest - H + 1 .. newest of the current stream
@@ -157,6 +204,9 @@ class Monitor:
         # (the filters were designed once, with the bank), so the loop never stalls (a stall would
         # silence the heartbeat)
         self._fresh = make_strategy(self.strategy_name, settings=self.settings, trigger=trigger)
+        self._fresh_of = {k: (self._fresh if k == "drive" else
+                              make_strategy(self.strategy_name, settings=c.settings, trigger=c.trigger))
+                          for k, c in (chains or {}).items()}
         # the stream's own history (monitor/stream_guard.py); flood, flood_key: the process's FloodBudget
         self.guard = StreamGuard(self.rate, self.fallback, mcfg)
         self.flood, self.flood_key = None, None
@@ -191,6 +241,41 @@ class Monitor:
         self._lane_state = 0     # the predicted-state lane starts afresh (0: nothing logged in this stream)
         self._truth_prev = (-2, -1)   # (seq, level) of the last sample of the last truth message (recording)
         self._switch_at.clear()
+
+    def _use(self, key: str) -> None:
+        """Run the chain `key` ("mru", "drive") from the next sample; the caller resets its filters and
+        strategy (a stream start, or `_mru_dropout`)."""
+        c = self.chains[key]
+        self.chain = key
+        self.manifest, self.model_path, self.settings = c.manifest, c.model_path, c.settings
+        self.classifier, self.trigger, self.bank = c.classifier, c.trigger, c.bank
+        self.needs_mru = c.needs_mru
+        self._fresh = self._fresh_of[key]
+
+    def _choose(self, m: wire.Motor) -> None:
+        """A stream starts: the model its samples support."""
+        key = "mru" if m.mru is not None else "drive"
+        self._use(key)
+        log.info("%s: stream %d %s: model %s", self.name, m.sid, "carries the MRU channel" if key == "mru" else
+                 "has no MRU channel: drive only", config.shown(self.model_path))
+
+    def _mru_dropout(self, m: wire.Motor) -> None:
+        """The stream's MRU channel stopped (a message without `mru` after ones with it): the drive-only
+        model from this message on, its filters and strategy afresh, so it warms up (no decision, the
+        drive in normal mode) before it decides. It stays on it until the next stream."""
+        self.counts["mru_dropouts"] += 1
+        self.flush_log()
+        self._use("drive")
+        self.bank.reset(self.row)
+        self.strategy = copy.deepcopy(self._fresh)
+        self.warming = False
+        self._warm_gap_seq = 1 << 62
+        text = (f"MRU channel lost at seq {m.seq} (stream {m.sid}): continuing on the drive-only model "
+                f"{config.shown(self.model_path)} after its {self.settings.warmup_seconds:.2f} s warm-up (drive in "
+                f"normal mode meanwhile)")
+        log.warning("%s: %s", self.name, text)
+        if self.recorder is not None:
+            self._event(m.seq, m.t_sim, text, "WARN", wall=time.time_ns())
 
     def end_stream(self, why: str) -> None:
         """The plant's stream stopped (silence, or its liveliness token went): reset and wait."""
@@ -237,7 +322,7 @@ class Monitor:
             self._bad(e.kind, str(e))
             return
         now = time.monotonic_ns() if recv_ns is None else recv_ns
-        if self.needs_mru and m.mru is None:
+        if self.needs_mru and m.mru is None and self.chains is None:     # an explicit model: refused
             self._bad("missing_input", "the model's motion features need the stream's `mru` field (a motion "
                                        "reference unit); this stream has none")
             return
@@ -254,10 +339,14 @@ class Monitor:
         if m.sid != self.plant_sid:        # a new stream, or this one again after it fell silent
             if self.plant_sid is not None:
                 log.info("%s: new plant stream %d replaces %d", self.name, m.sid, self.plant_sid)
+            if self.chains is not None:
+                self._choose(m)
             self._reset_stream(m.sid, now)
             self.counts["streams"] += 1
             if self.flood is not None:
                 self.flood.live[self.flood_key] = m.sid
+        elif self.chain == "mru" and m.mru is None:
+            self._mru_dropout(m)
         first, last = m.seq, m.seq + m.n - 1
         if v.gap:
             self.counts["gaps"] += 1
@@ -713,7 +802,7 @@ class Monitor:
         lat = self.latency.summary((50, 90, 99)) or {"p50": math.nan, "p90": math.nan, "p99": math.nan, "max": math.nan}
         total = max(1, sum(self.state_counts))
         return {
-            "model": str(self.model_path), "strategy": self.strategy_name, "sid": self.sid, "plant_sid": self.plant_sid,
+            "model": str(self.model_path), "model_chain": self.chain, "strategy": self.strategy_name, "sid": self.sid, "plant_sid": self.plant_sid,
             "counts": dict(self.counts), "bad": sum(self.counts[k] for k in BAD),
             "accuracy_vs_truth": self.acc_ok / self.acc_n if self.acc_n else None, "samples_with_truth": self.acc_n,
             "warmup_samples_with_truth": self.warm_n,
@@ -735,8 +824,8 @@ def features_of(mons: list, msgs: list) -> list:
     out = [None] * len(msgs)
     groups: dict = {}
     for i, (mon, m) in enumerate(zip(mons, msgs)):
-        groups.setdefault((m.n, m.mru is not None), []).append(i)
-    for (n, mru), idx in groups.items():
+        groups.setdefault((m.n, m.mru is not None, id(mon.bank)), []).append(i)   # one block per bank (chain)
+    for (n, mru, _), idx in groups.items():
         if n == 1 and len(idx) == 1:
             out[idx[0]] = mons[idx[0]]._one_sample(msgs[idx[0]])
             continue
@@ -898,6 +987,8 @@ def recording_properties(a, mon: "Monitor", names, sid) -> dict:
              "features": ",".join(mon.settings.feature_names)}
     if a.strategy == "horizon" and getattr(a, "trigger_model", None):
         model["trigger"] = config.shown(a.trigger_model)
+    if mon.chains is not None:    # the model follows the stream (an event marks an MRU dropout)
+        model["chosen"] = chain_text(mon.chains)
     software = {"propvent": __version__, "rerun_sdk": rerun.__version__, "python": platform.python_version(),
                 "xgboost": xgboost.__version__, "numpy": np.__version__, "platform": sys.platform}
     return {"run": run_props, "model": model, "software": software}
@@ -918,7 +1009,15 @@ def _status_line(mons, since, prev) -> str:
             + f", {sum(m.switches for m in mons)} switches, {sum(m.counts['commands'] for m in mons)} commands, "
             f"latency p50 {lat.percentile(50):.0f} us p99 {lat.percentile(99):.0f} us, "
             f"{sum(m.counts['lost'] for m in mons)} lost, {bad} bad, "
-            f"streams {sum(m.plant_sid is not None for m in mons)}/{len(mons)} live")
+            f"streams {sum(m.plant_sid is not None for m in mons)}/{len(mons)} live"
+            + ("" if mons[0].chains is None else ", model " + _models_in_use(mons)))
+
+
+def _models_in_use(mons) -> str:
+    """The models the thrusters run now, with how many (the model follows each stream)."""
+    used = collections.Counter(f"{Path(m.model_path).stem} ({'MRU' if m.chain == 'mru' else 'drive only'})"
+                               for m in mons if m.plant_sid is not None)
+    return ", ".join(f"{k}" + (f" x{n}" if len(mons) > 1 else "") for k, n in used.items()) or "none yet (no stream)"
 
 
 def warmup_note(s: dict) -> str:
@@ -940,6 +1039,10 @@ def human_summary(s: dict) -> str:
         f"  accuracy     {acc:.3f} over {s['samples_with_truth']} samples with truth from the first sample"
         f"{warmup_note(s)}" if acc is not None else
         "  accuracy     n/a (no truth received)",
+        *([f"  model        {Path(s['model']).name}"
+           + (f" ({'the stream carries the MRU channel' if s['model_chain'] == 'mru' else 'drive only: no MRU channel'}"
+              + (f"; {c['mru_dropouts']} MRU dropout(s)" if c.get("mru_dropouts") else "") + ")"
+              if s.get("model_chain") else "")] if s.get("model") else []),
         f"  switches     {s['switches']} to adverse, {s['ineffective_switches']} ineffective; {c['commands']} commands "
         f"({c['resends']} re-sent)",
         f"  latency      p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us (sample's scheduled time to the output)",
@@ -968,11 +1071,13 @@ def run(a) -> dict:
     decimate = config.load("strategy.toml")["switching"]["decimate_state"]
     # the model is checked before any network I/O, so a wrong model fails fast and clearly; the session
     # opens before the classifier is built, so clients can connect while a new model compiles (~10-30 s once)
-    booster, manifest, model_path = load_model(a.model)    # a.model None: the shipped model
-    settings = settings_for(manifest)
-    trigger = trigger_booster = None
-    if a.strategy == "horizon":    # the trigger model of the same feature set, checked before any I/O too
-        trigger_booster, thr, _ = check_trigger(a.trigger_model or shipped_name("horizon", settings.variant), settings)
+    # without --model (and --trigger-model) the model follows the stream: the MRU model while it carries
+    # the MRU channel, else the drive-only one (Chain, stream_chains); an explicit model is the only one
+    auto = a.model is None and getattr(a, "trigger_model", None) is None
+    chains = stream_chains(a.strategy, capacity) if auto else {"given": Chain(a.model, a.strategy, capacity,
+                                                                               getattr(a, "trigger_model", None))}
+    main_chain = chains["drive" if auto else "given"]
+    settings, model_path = main_chain.settings, main_chain.model_path
     session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
     sid = wire.new_id()
     log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
@@ -980,10 +1085,9 @@ def run(a) -> dict:
     index: dict = {}             # motor / truth key -> (kind, thruster)
     hb_pubs, tokens = [], []
     try:
-        classifier = Classifier(booster)               # built once (compiled: ~10-30 s for a new model)
-        if trigger_booster is not None:
-            trigger = (Classifier(trigger_booster), thr)
-        bank = PipelineBank(settings, max(1, capacity))    # every thruster's filters: one row each
+        for c in chains.values():      # classifiers built once (compiled: ~10-30 s for a new model), one bank each
+            c.build()                  # (every thruster's filters: one row each)
+        classifier, trigger, bank = main_chain.classifier, main_chain.trigger, main_chain.bank
     except BaseException:
         session.close()
         raise
@@ -998,8 +1102,8 @@ def run(a) -> dict:
         """Serve one more thruster: its Monitor (row k of the bank), publishers and liveliness token."""
         k = len(mons)
         keys = {t: wire.key(a.prefix, a.vessel, name, t) for t in ("motor", "truth", "cmd", "state", "heartbeat", "alive")}
-        mon = Monitor(a.model, a.strategy, None, settings, decimate_state=decimate, classifier=classifier, sid=sid,
-                      name=name, trigger=trigger, log_every=log_every, bank=bank, row=k)
+        mon = Monitor(model_path, a.strategy, None, settings, decimate_state=decimate, classifier=classifier, sid=sid,
+                      name=name, trigger=trigger, log_every=log_every, bank=bank, row=k, chains=chains if auto else None)
         mon.publish_cmd = net.publisher(session, keys["cmd"], "control").put
         mon.publish_state = net.publisher(session, keys["state"], "telemetry").put
         mon.flood, mon.flood_key = flood, keys["motor"]
@@ -1067,7 +1171,8 @@ def run(a) -> dict:
         signal.signal(signal.SIGUSR1, lambda *_: stop.update(dump=True))
     log.info("monitor %d: %s (%s): model %s (%s), strategy %s, receive %s, %s", sid,
              wire.key(a.prefix, a.vessel, chunk, "motor"), f"{len(mons)} thrusters" if not match else
-             f"thrusters discovered, at most {capacity}", config.shown(model_path), classifier.backend, a.strategy,
+             f"thrusters discovered, at most {capacity}", chain_text(chains) if auto else config.shown(model_path),
+             classifier.backend, a.strategy,
              a.receive, a.listen or a.connect)
     t_start = time.monotonic()
     cpu0 = time.process_time()
@@ -1081,7 +1186,7 @@ def run(a) -> dict:
         wall = max(1e-9, time.monotonic() - t_start)
         summaries = [m.summary(final) for m in mons]
         if not summaries:        # --match and nothing discovered: an idle thruster's zeros
-            summaries = [Monitor(a.model, a.strategy, None, settings, classifier=classifier, bank=bank,
+            summaries = [Monitor(model_path, a.strategy, None, settings, classifier=classifier, bank=bank,
                                  row=0, trigger=trigger).summary(final)]
         summary = dict(summaries[0])
         summary["cpu_percent"] = 100.0 * (time.process_time() - cpu0) / wall

@@ -67,10 +67,12 @@ class RealtimePlant:
     def __init__(self, params, condition, sea="regular", seed=0, rate=1000.0, batch=1, vessel="fantasy",
                  thruster="pod1", prefix="propvent", zenoh_config=None, listen=None, connect=None,
                  max_command_age=1.0, thrusters=1, truth_every=10, compute_lead=0.002, watchdog=None,
-                 max_inbox=1000, retry_s=30.0, mru=True):
-        """mru: also send the motion reference unit's channel (the optional motor field `mru`)."""
+                 max_inbox=1000, retry_s=30.0, mru=True, mru_dropout_at=None):
+        """mru: also send the motion reference unit's channel (the optional motor field `mru`);
+        mru_dropout_at: stop sending it from this many seconds of samples on (an MRU failure, for tests)."""
         self.k = int(thrusters)
         self.mru = bool(mru)
+        self.mru_until = None if mru_dropout_at is None else int(round(float(mru_dropout_at) * rate))
         self.names = wire.thruster_names(thruster, self.k)
         self.plant = Plant(params, [condition] * self.k, sea, seed, rate)
         self.rate, self.batch, self.max_age_ns = rate, int(batch), int(max_command_age * 1e9)
@@ -306,7 +308,8 @@ class RealtimePlant:
             self._poll_commands()
             out = self.plant.step(m)
             x = np.concatenate([out["i_abc"], out["speed_rpm"][:, :, None]], axis=2)   # (K, m, 4)
-            mru = np.stack([out["acc_z_stern"], out["pitch_rate"]], axis=2) if self.mru else None   # (K, m, 2)
+            send_mru = self.mru and (self.mru_until is None or i < self.mru_until)
+            mru = np.stack([out["acc_z_stern"], out["pitch_rate"]], axis=2) if send_mru else None   # (K, m, 2)
             t_first = t0 + int(i * period_ns)
             motor = [wire.encode_motor(self.sid[k], i, t_first, self._wire_period, float(out["t_sim"][k, 0]),
                                        MODES[int(self.plant.target[k])], x[k], None if mru is None else mru[k])
@@ -377,7 +380,8 @@ def main(args, params, condition):
     rt_plant = RealtimePlant(params, condition, args.sea, args.seed, args.rate, args.batch, args.vessel, args.thruster,
                              args.prefix, args.zenoh_config, args.listen, args.connect, args.max_command_age,
                              args.thrusters, pub_cfg["truth_every"], pub_cfg["compute_lead"], rt["watchdog"],
-                             pub_cfg["max_inbox"], rt["zenoh"]["connect_retry"], args.mru)
+                             pub_cfg["max_inbox"], rt["zenoh"]["connect_retry"], args.mru,
+                             getattr(args, "mru_dropout_at", None))
     rt_plant.summary_json = args.summary_json
     signal.signal(signal.SIGINT, rt_plant.stop)
     signal.signal(signal.SIGTERM, rt_plant.stop)

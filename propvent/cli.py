@@ -172,6 +172,8 @@ def _sim(p, rt):
                    help="wait up to S seconds for a monitor's liveliness token before publishing [s]")
     p.add_argument("--mru", action=argparse.BooleanOptionalAction, default=rt["publisher"]["mru"],
                    help="also send the stern's motion reference unit channel (vertical acceleration, pitch rate)")
+    p.add_argument("--mru-dropout-at", type=nonneg_float, default=None, metavar="S",
+                   help="stop sending the MRU channel after S seconds of samples (an MRU failure; default: never)")
     p.add_argument("--summary-json", default=None, metavar="FILE",
                    help="also write the statistics here: every status interval, on SIGUSR1 and at the end")
     _sea(p)

@@ -30,6 +30,10 @@ def propvent_cmd(*args):
     return [sys.executable, "-m", "propvent.cli", *args]
 
 
+MODEL_WHY = {"mru": ": the stream carries the MRU channel", "drive": ": drive only, no MRU channel",
+             "dropout": ": drive only after an MRU dropout"}
+
+
 def _summary_text(mon: dict, sim: dict, rrd, rate_hz: float | None = None, load=None) -> str:
     c = mon["counts"]
     acc = mon.get("accuracy_vs_truth")
@@ -43,7 +47,9 @@ def _summary_text(mon: dict, sim: dict, rrd, rate_hz: float | None = None, load=
         f"  switches          {mon['switches']} to adverse, {mon['ineffective_switches']} ineffective "
         f"(adverse episodes without full ventilation)",
         f"  latency           p50 {lat['p50']:.0f} us, p99 {lat['p99']:.0f} us (sample's scheduled time to the monitor's output)",
-        f"  monitor compute   {mon['compute_us_per_sample']:.1f} us/sample ({mon['classifier_backend']} classifier)",
+        f"  monitor compute   {mon['compute_us_per_sample']:.1f} us/sample ({mon['classifier_backend']} classifier, "
+        f"model {Path(mon.get('model') or '?').stem}"
+        f"{MODEL_WHY.get('dropout' if c.get('mru_dropouts') else mon.get('model_chain'), '')})",
         f"  plant             {sim.get('samples', '?')} samples published, lateness p50 {sim.get('lateness_us_p50', 0):.0f} us, "
         f"{sim.get('commands_applied', 0)} commands applied, {sim.get('commands_rejected', 0)} rejected, "
         f"{sim.get('failsafes', 0)} fail-safes",
@@ -66,15 +72,20 @@ def _read_json(path: Path) -> dict:
 def check_model(model, strategy: str = "predict", trigger_model=None) -> tuple[Path, list[str]]:
     """Load the model now (manifest, pipeline settings, the booster), and for the horizon strategy its
     trigger model: ValueError / FileNotFoundError with one line naming the file, before anything is
-    started. Returns the model's path and the monitor arguments that name the trigger."""
+    started. Returns the model's path and the monitor arguments that name it and the trigger. Neither
+    given: the monitor's model follows the stream (monitor.live.stream_chains, both checked here), no arguments."""
     from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
+    if model is None and trigger_model is None:
+        from monitor.live import stream_chains
+        chains = stream_chains(strategy, 1)
+        return chains["drive"].model_path, []
     _, manifest, path = load_model(config.model_path(model))
     if strategy != "horizon":
-        return path, []
+        return path, ["--model", str(path)]
     settings = settings_for(manifest)
     tpath = config.model_path(trigger_model or shipped_name("horizon", settings.variant))
     load_trigger(tpath, settings)
-    return path, ["--trigger-model", str(tpath)]
+    return path, ["--model", str(path), "--trigger-model", str(tpath)]
 
 
 def main(a) -> int:
@@ -104,7 +115,7 @@ def _run(a, rt, endpoint, model, trigger_args, rrd, work: Path) -> int:
     common = ["--connect", endpoint, "--vessel", a.vessel, "--thruster", a.thruster]
     props = [f"condition={a.condition}", f"sea={a.sea}", f"seed={a.seed}", f"duration_s={a.duration:g}",
              "plant=simulated (propvent sim)", "source=propvent demo"]   # stored with the recording
-    mon = subprocess.Popen(propvent_cmd("monitor", "--model", str(model), "--strategy", a.strategy, *trigger_args, "--rerun", rrd,
+    mon = subprocess.Popen(propvent_cmd("monitor", "--strategy", a.strategy, *trigger_args, "--rerun", rrd,
                                         "--rerun-decimate", str(a.rerun_decimate),
                                         "--summary-json", str(summary_file), "--zenoh-config", creds["monitor"], *common,
                                         *(x for prop in props for x in ("--recording-property", prop))),

@@ -269,6 +269,13 @@ def _evaluate(p, rt):
     g.add_argument("--seed", type=int, default=None, help="simulation seed (default: configs/training.toml test_seed)")
     g.add_argument("--duration", type=positive_float, default=300.0, help="simulated seconds [s]")
     _json_opt(g, "the result")
+    g = p.add_argument_group("trade-off mode (--tradeoff): the shipped broad triggers' curve on the validation split")
+    g.add_argument("--tradeoff", action="store_true",
+                   help="write tradeoff.json/.md/.png to --out: missed full events, ineffective switches per full event "
+                        "and lead time over the trigger's threshold and tau, the operating point marked (training/tradeoff.py)")
+    g.add_argument("--broad-root", default="data/broad", metavar="DIR",
+                   help="the broad datasets (python -m training.broad data; default data/broad)")
+    g.add_argument("--tradeoff-variants", default="forecast,motion_forecast", help="feature sets of the shipped triggers")
 
 
 def _control_eval(p, rt):

@@ -89,3 +89,36 @@ def test_a_split_prints_as_one_conditions_spec(capsys):
     assert conditions.parse(spec) == [dataclasses.replace(c, application="Other") for c in broad.draw_sea_states("test")]
     with pytest.raises(ValueError, match="whole number"):
         conditions.parse("wind=20,period=12,hs=5,no=x")
+
+
+def test_the_tradeoff_curve_counts_missed_events_and_ineffective_switches():
+    """training/broad.py tradeoff_curve (the one implementation behind the choice and `propvent evaluate
+    --tradeoff`) on a hand-made stream: two full events, one warned 1 s ahead, one unwarned, and one
+    warning in clean water (an ineffective switch)."""
+    from training import broad
+    t = np.arange(200) * 0.1
+    y = np.ones(200, int)
+    y[50:60] = 3        # full event 1 at 5.0 s
+    y[150:160] = 3      # full event 2 at 15.0 s
+    p = np.zeros(200)
+    p[40:60] = 0.8      # warns event 1 from 4.0 s: lead 1 s
+    p[100:105] = 0.4    # clean water: a false alarm at thresholds <= 0.4
+    pts = {q["threshold"]: q for q in broad.tradeoff_curve(y, p, t, None, [0.3, 0.5, 0.9])}
+    assert pts[0.3]["full_events"] == 2 and pts[0.3]["missed"] == 0.5 and pts[0.3]["ineffective_per_full_event"] == 0.5
+    assert pts[0.5]["ineffective_per_full_event"] == 0.0 and abs(pts[0.5]["median_lead_warned_s"] - 1.0) < 1e-9
+    assert pts[0.5]["warned_0_5s"] == 0.5 and pts[0.9]["missed"] == 1.0 and pts[0.9]["median_lead_warned_s"] is None
+
+
+def test_the_targets_are_in_one_place():
+    """Issue 19: its targets replace issue 9's in the code; configs/targets.toml holds them, the Table 1
+    trigger's false-alarm budget is read from there (the same 0.1 / min), and evaluate.py keeps no table."""
+    from core import config
+    from training import evaluate, targets
+    T = targets.load()
+    assert T["calm"]["false_alarms_per_min"] == 0.1 and T["warning"]["false_alarms_per_min"] == 1.0
+    assert (T["warning"]["warned_mru"], T["warning"]["warned_drive"]) == (0.70, 0.30)
+    assert T["closed_loop"]["missed_max"] == 0.05 and T["forecaster"]["r2_1s_mru"] == 0.87
+    assert "false_alarms_per_min" not in config.load("training.toml")["horizon"]
+    assert not hasattr(evaluate, "TARGETS") and targets.calm_false_alarm_budget() == 0.1
+    w = targets.warned_at_ceiling({"warned_0_5s": 0.75, "false_alarms_per_min": 0.9}, mru=True)
+    assert w["met"] == "yes" and targets.warned_at_ceiling({"warned_0_5s": 0.75, "false_alarms_per_min": 1.2}, True)["met"] == "no"

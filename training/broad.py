@@ -184,6 +184,29 @@ def _brief(s: dict) -> dict:
     return {k: s[k] for k in ("full_events", "warned_0_5s", "warned_1s", "false_alarms_per_min", "clean_minutes")}
 
 
+def tradeoff_point(s: dict) -> dict:
+    """One point of the trade-off curve from a warning's episode scores (training/episodes.score): open
+    loop, every warning run is a switch, one without full ventilation an ineffective one (a false alarm);
+    an event unwarned at its onset is missed; lead time of the warned events."""
+    n = s["full_events"]
+    return {**_brief(s), "missed": (n - s["warned"]) / n if n else None,
+            "ineffective_per_full_event": s["false_alarms"] / n if n else None,
+            "false_alarms": s["false_alarms"], "median_lead_warned_s": s["median_lead_warned_s"]}
+
+
+def tradeoff_curve(y, p, t, group, thresholds) -> list[dict]:
+    """The trigger's warning (p >= threshold) scored at each threshold: `tradeoff_point`s."""
+    from training import episodes
+    return [{"threshold": float(thr), **tradeoff_point(episodes.score(y, y, p >= thr, t, group))} for thr in thresholds]
+
+
+def trigger_fit(rows_tr, tau: float, cfg, hyper, nthread):
+    """The two-class model P(full ventilation within tau), fitted on these (train) rows."""
+    from training import model
+    lab = np.where(rows_tr.full_within(float(tau)), 2, 1)
+    return model.fit(rows_tr.X, lab, hyper, cfg, seed=0, nthread=nthread, weights="none", n_classes=2)
+
+
 def states_choice(rows_tr, rows_va, cfg, hyper_candidates, weightings, nthread):
     """The states model's hyperparameters and class weighting, chosen on validation: the highest mean
     recall of states 2-4 among candidates whose state-1 recall is at least `min_recall_1` (a false
@@ -208,17 +231,15 @@ def trigger_choice(rows_tr, rows_va, cfg, hyper, nthread):
     """P(full ventilation within tau): one two-class model per candidate tau; tau and threshold chosen
     on validation for the operating point (configs/strategy.toml [operating_point]): the most full
     events warned >= 0.5 s ahead at <= `false_alarms_per_min` false alarms per minute of clean water."""
-    from training import episodes, model
+    from training import model
     op = operating_config()
     cands = threshold_candidates(op)
     out = []
     for tau in op["taus"]:
-        lab = np.where(rows_tr.full_within(float(tau)), 2, 1)
-        b = model.fit(rows_tr.X, lab, hyper, cfg, seed=0, nthread=nthread, weights="none", n_classes=2)
+        b = trigger_fit(rows_tr, tau, cfg, hyper, nthread)
         p = model.predict_proba(b, rows_va.X)[:, 1]
         pick = warned_under_budget(rows_va.y, p, rows_va.t, rows_va.group(), float(op["false_alarms_per_min"]), cands)
-        curve = [{"threshold": float(thr), **_brief(episodes.score(rows_va.y, rows_va.y, p >= thr, rows_va.t,
-                                                                  rows_va.group()))} for thr in cands[::5]]
+        curve = tradeoff_curve(rows_va.y, p, rows_va.t, rows_va.group(), cands[::5])
         print(f"  trigger tau {tau:g} s: {pick}", flush=True)
         out.append({"tau": float(tau), "choice": pick, "curve": curve, "booster": b})
     met = [c for c in out if c["choice"]["met_budget"]]
@@ -339,12 +360,33 @@ def report(root: Path, out: Path, variants=("forecast", "motion_forecast")) -> d
                        "recall": metrics.per_state_recall(sub.y, pred[m])}
         cands = np.round(np.arange(0.05, 1.0, 0.05), 3)
         r["tradeoff_test"] = [{"threshold": float(c), **_brief(episodes.score(te.y, te.y, p >= c, te.t, g))} for c in cands]
+        r["targets"] = judged(r, sman, "motion" in v)
         res[v] = r
         print(f"{v}: {json.dumps({k: r[k] for k in ('all', 'calm') if k in r})}", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / "broad.json").write_text(json.dumps(res, indent=1))
     (out / "broad.md").write_text(render(res))
     return res
+
+
+def judged(r: dict, sman: dict, mru: bool) -> list[dict]:
+    """Issue 19's targets (configs/targets.toml, training/targets.py) beside this feature set's test scores."""
+    from training import targets
+    T = targets.load()
+    fa = ((r.get("calm") or {}).get("trigger") or {}).get("false_alarms_per_min")
+    out = [{"quantity": "calm seas, open loop: false alarms / min (trigger)", "ours": _f(fa),
+            "target": f"<= {T['calm']['false_alarms_per_min']:g}", "met": targets.at_most(fa, T["calm"]["false_alarms_per_min"])},
+           {"quantity": "irregular seas: full events warned ahead (trigger)",
+            **targets.warned_at_ceiling((r.get("irregular") or {}).get("trigger"), mru, T)}]
+    if mru:
+        out.append({"quantity": "regular seas: the states model's recall",
+                    **targets.regular_states_mru((r.get("regular") or {}).get("recall"), T)})
+    skill = ((sman.get("training") or {}).get("forecaster_validation_r2") or [])
+    r2 = next((x["r2"] for x in skill if abs(x["horizon_s"] - 1.0) < 1e-9), None)
+    goal = T["forecaster"]["r2_1s_mru"]
+    out.append({"quantity": "forecaster R^2 at +1 s (validation split, from the model's manifest)", "ours": _f(r2),
+                "target": f">= {goal:g}" if mru else "reported", "met": targets.at_least(r2, goal) if mru else "-"})
+    return out
 
 
 def _f(x, fmt="{:.2f}"):
@@ -370,6 +412,10 @@ def render(res: dict) -> str:
                 s = r[name][w]
                 lines.append(f"| {name} | {w} | {s['full_events']} | {_f(s['warned_0_5s'])} | {_f(s['warned_1s'])} | "
                              f"{_f(s['false_alarms_per_min'])} |")
+        if r.get("targets"):
+            lines += ["", "Issue 19's targets (configs/targets.toml):", "", "| quantity | target | measured | met |",
+                      "|---|---|---|---|"] + [f"| {x['quantity']} | {x['target']} | {x['ours']} | {x['met']} |"
+                                              for x in r["targets"]]
         rec = r["states"]["per_state_recall"] if "per_state_recall" in r["states"] else r["states"].get("recall")
         lines += ["", f"States model, all test rows: {json.dumps(rec)}; balanced accuracy "
                       f"{_f(r['states'].get('balanced_accuracy'), '{:.3f}')}", "",

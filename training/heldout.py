@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from training import data, episodes, metrics, model
+from training import data, episodes, metrics, model, targets
 
 ORACLE = "oracle"
 
@@ -75,7 +75,7 @@ def horizon_model(rows, X, hyper, cfg, folds, weights, seed, nthread, score_mask
         val = inner.take(va)
         pv = model.predict_proba(b, Xi[va])[:, 1]
         hz = cfg["horizon"]
-        thr = episodes.threshold_for_false_alarm_rate(val.y, pv, val.t, val.group(), hz["false_alarms_per_min"], row_dt,
+        thr = episodes.threshold_for_false_alarm_rate(val.y, pv, val.t, val.group(), targets.calm_false_alarm_budget(), row_dt,
                                                       np.round(np.arange(hz["threshold_step"], 1.0, hz["threshold_step"]), 4))
         thresholds.append(thr["threshold"])
         b = model.fit(X[train], y[train], hyper, cfg, seed=seed, nthread=nthread, weights=weights, n_classes=2)

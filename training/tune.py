@@ -27,7 +27,7 @@ import numpy as np
 
 from core import config
 from monitor.pipeline import PipelineSettings
-from training import data, episodes, metrics, model
+from training import data, episodes, metrics, model, targets
 from training.optimizers import NAMES, Space, minimize
 
 REPORTS = Path("reports")   # outputs go to the current directory
@@ -234,7 +234,7 @@ def trigger_threshold(b, rows: data.Rows, cfg: dict) -> dict:
     """The horizon trigger's threshold, chosen on these (validation) rows for the false-alarm budget."""
     p = model.predict_proba(b, rows.X)[:, 1]
     hz = cfg["horizon"]
-    return episodes.threshold_for_false_alarm_rate(rows.y, p, rows.t, rows.group(), hz["false_alarms_per_min"],
+    return episodes.threshold_for_false_alarm_rate(rows.y, p, rows.t, rows.group(), targets.calm_false_alarm_budget(),
                                                    1.0 / cfg["rows"]["train_rate"],
                                                    np.round(np.arange(hz["threshold_step"], 1.0, hz["threshold_step"]), 4))
 
@@ -278,7 +278,7 @@ def train_main(a):
         shown = f"time-blocked validation balanced accuracy {val['balanced_accuracy']:.4f}"
     else:
         trigger = {"horizon_s": horizon, **trigger_threshold(b_val, val_rows, cfg),
-                   "false_alarms_per_min_limit": cfg["horizon"]["false_alarms_per_min"],
+                   "false_alarms_per_min_limit": targets.calm_false_alarm_budget(),
                    "chosen_on": "time-blocked validation rows of the training conditions"}
         val = episodes.score(val_rows.y, val_rows.y, model.predict_proba(b_val, val_rows.X)[:, 1] >= trigger["threshold"],
                              val_rows.t, val_rows.group(), 1.0 / cfg["rows"]["train_rate"])

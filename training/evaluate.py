@@ -250,7 +250,8 @@ def tradeoff_main(a) -> int:
     variants = tuple(v for v in a.tradeoff_variants.split(",") if v)
     cmd = " ".join(shlex.quote(str(p)) for p in ["propvent", "evaluate", "--tradeoff", "--broad-root",
                                                       config.shown(a.broad_root), "--out", config.shown(a.out)]
-                   + (["--tradeoff-variants", a.tradeoff_variants] if variants != tradeoff.VARIANTS else []))
+                   + (["--tradeoff-variants", a.tradeoff_variants] if variants != tradeoff.VARIANTS else [])
+                   + (["--nthread", str(a.nthread)] if a.nthread else []))
     out = Path(a.out)
     res = tradeoff.write(Path(a.broad_root), out, variants, a.nthread or 1, cmd)
     for v, r in res["variants"].items():
@@ -262,9 +263,56 @@ def tradeoff_main(a) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------
+# Table 5 of other models (the shipped broad pair by default)
+# --------------------------------------------------------------------------------------------
+
+def table5_models_main(a) -> int:
+    """Table 5 (table5: the episode bootstrap on the verification conditions of categories 1 and 2) for
+    each model of --table5-models, on the Table 1 datasets of --data-root, rows from that model's own
+    pipeline warm-up (PipelineSettings.warmup_seconds, where the monitor starts deciding), beside the
+    paper's. Writes table5.json and table5.md (report_markdown.section_table5) to --out."""
+    from monitor.model_file import settings_for
+    seas = tuple(s for s in a.seas.split(",") if s)
+    names = [m for m in a.table5_models.split(",") if m] or [config.default_model_name(), config.default_model_name(mru=True)]
+    T5, info, verif = {}, None, None
+    for name in names:
+        booster, manifest, mpath = load_model(name)
+        settings = settings_for(manifest)
+        cfg = data.training_config()
+        cfg = {**cfg, "rows": {**cfg["rows"], "warmup": max(cfg["rows"]["warmup"], settings.warmup_seconds)}}
+        rows, info = data.load_rows(seas, settings, cfg, data_root=a.data_root)
+        verif = data.held_out_conditions(info, cfg)
+        ver = rows.take(np.isin(rows.cond, verif))
+        pred = model.predict_state(booster, ver.X)
+        T5[mpath.stem] = {"label": f"{mpath.name} ({settings.variant} features, rows from {cfg['rows']['warmup']:.1f} s)",
+                          "seas": table5(ver, pred, a.bootstrap, a.bootstrap_seed)}
+        print(f"table5 {mpath.name}: " + "; ".join(
+            f"{sea} cat. {c}: per-state mean {r['point_per_state_mean']:.3f}, bootstrap mean {r['mean']:.3f}"
+            for sea, by in T5[mpath.stem]["seas"].items() for c, r in by.items() if r and r.get("mean") is not None),
+              flush=True)
+    from training.report_markdown import section_table5
+    R = {"kind": "propvent-table5", "table5": T5, "bootstrap": {"B": a.bootstrap, "seed": a.bootstrap_seed},
+         "verification_conditions": verif, "paper_verification": data.training_config()["splits"]["paper_verification"],
+         "categories": info["categories"], "datasets": info["datasets"], "paper": PAPER["table5"]}
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table5.json").write_text(json.dumps(R, indent=1, default=model.jsonable))
+    cmd = ["propvent", "evaluate", "--table5-models", ",".join(names), "--seas", a.seas, "--out", config.shown(out)]
+    if a.data_root:
+        cmd += ["--data-root", config.shown(a.data_root)]
+    (out / "table5.md").write_text("\n".join([f"Produced by `{' '.join(cmd)}`; verification conditions {verif} "
+                                               "(the rule of training.data.verification_conditions).\n"]
+                                              + section_table5(R)) + "\n")
+    print(f"wrote {out / 'table5.md'}, table5.json")
+    return 0
+
+
 def main(a) -> int:
     if getattr(a, "tradeoff", False):
         return tradeoff_main(a)
+    if getattr(a, "table5_models", None) is not None:
+        return table5_models_main(a)
     if a.condition:
         return sea_state_main(a)
     return report_main(a)

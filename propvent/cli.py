@@ -276,6 +276,8 @@ def _evaluate(p, rt):
     g.add_argument("--broad-root", default="data/broad", metavar="DIR",
                    help="the broad datasets (python -m training.broad data; default data/broad)")
     g.add_argument("--tradeoff-variants", default="forecast,motion_forecast", help="feature sets of the shipped triggers")
+    p.add_argument("--table5-models", nargs="?", const="", default=None, metavar="M,M",
+                   help="only Table 5 of these models (no name: the shipped broad drive-only and MRU models) on --data-root")
 
 
 def _control_eval(p, rt):

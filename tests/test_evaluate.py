@@ -154,3 +154,35 @@ def test_sea_state_mode(tiny, tmp_path):
     assert d["sea"] == "irregular" and d["seed"] == 7 and d["condition"]["wind"] == 20.0
     assert np.array(d["confusion"]).sum() == d["n"] > 0
     assert set(d["episodes"]) == {"full_events", "warned_0_5s", "warned_1s", "median_lead_s", "false_alarms_per_min"}
+
+
+def test_table5_of_other_models(tiny, tmp_path):
+    """`propvent evaluate --table5-models M`: Table 5 (the same episode bootstrap) of the named models on
+    --data-root, written as table5.json / table5.md beside the paper's figures."""
+    root, mpath, _ = tiny
+    out = tmp_path / "t5"
+    r = run_propvent("evaluate", "--table5-models", str(mpath), "--seas", "regular", "--data-root", str(root),
+                     "--out", str(out), "--bootstrap", "50")
+    assert "table5.md" in r.stdout
+    R = json.loads((out / "table5.json").read_text())
+    t = R["table5"][mpath.stem]["seas"]["regular"]
+    assert R["verification_conditions"] == [1, 24, 28] and t["1"]["B"] == 50 and t["1"]["conditions"] == [28]
+    md = (out / "table5.md").read_text()
+    assert "0.964" in md and "0.934" in md and "--table5-models" in md
+
+
+def test_tradeoff_markdown_and_figure_mark_the_operating_point(tmp_path):
+    """training/tradeoff.py renders a curve of broad.tradeoff_curve points with the operating point marked."""
+    from training import broad, tradeoff
+    t = np.arange(400) * 0.1
+    y = np.ones(400, int)
+    y[50:60] = y[250:260] = 3
+    p = np.where((t >= 4.0) & (t < 6.0), 0.8, 0.0) + np.where((t >= 20) & (t < 21), 0.3, 0.0)
+    pts = broad.tradeoff_curve(y, p, t, None, np.round(np.arange(0.05, 1.0, 0.05), 2))
+    op = {**next(q for q in pts if q["threshold"] == 0.5), "tau_s": 1.0, "rule": "test"}
+    res = {"variants": {"forecast": {"label": "drive only", "rows": 400, "sea_states": 1, "operating_point": op,
+                                     "curves": [{"tau_s": 1.0, "model": "test", "points": pts}]}}}
+    md = tradeoff.render_markdown(res, "propvent evaluate --tradeoff")
+    assert "**0.5** (operating point)" in md and "| 50 % |" in md
+    if tradeoff.figure(res, tmp_path / "t.png"):
+        assert (tmp_path / "t.png").stat().st_size > 1000

@@ -172,6 +172,8 @@ def _sim(p, rt):
                    help="wait up to S seconds for a monitor's liveliness token before publishing [s]")
     p.add_argument("--mru", action=argparse.BooleanOptionalAction, default=rt["publisher"]["mru"],
                    help="also send the stern's motion reference unit channel (vertical acceleration, pitch rate)")
+    p.add_argument("--mru-dropout-at", type=nonneg_float, default=None, metavar="S",
+                   help="stop sending the MRU channel after S seconds of samples (an MRU failure; default: never)")
     p.add_argument("--summary-json", default=None, metavar="FILE",
                    help="also write the statistics here: every status interval, on SIGUSR1 and at the end")
     _sea(p)
@@ -267,6 +269,15 @@ def _evaluate(p, rt):
     g.add_argument("--seed", type=int, default=None, help="simulation seed (default: configs/training.toml test_seed)")
     g.add_argument("--duration", type=positive_float, default=300.0, help="simulated seconds [s]")
     _json_opt(g, "the result")
+    g = p.add_argument_group("trade-off mode (--tradeoff): the shipped broad triggers' curve on the validation split")
+    g.add_argument("--tradeoff", action="store_true",
+                   help="write tradeoff.json/.md/.png to --out: missed full events, ineffective switches per full event "
+                        "and lead time over the trigger's threshold and tau, the operating point marked (training/tradeoff.py)")
+    g.add_argument("--broad-root", default="data/broad", metavar="DIR",
+                   help="the broad datasets (python -m training.broad data; default data/broad)")
+    g.add_argument("--tradeoff-variants", default="forecast,motion_forecast", help="feature sets of the shipped triggers")
+    p.add_argument("--table5-models", nargs="?", const="", default=None, metavar="M,M",
+                   help="only Table 5 of these models (no name: the shipped broad drive-only and MRU models) on --data-root")
 
 
 def _control_eval(p, rt):

@@ -22,11 +22,11 @@ test: install
 	$(BIN)/python -m pytest
 
 # Regenerate the pins from what the registry resolves today, in a throw-away venv (the extras of the
-# tests and of `make reports` included); then run `make test` and commit constraints.txt if it passes.
+# tests, of `make reports` and of `make browser-test` included); then run `make test` and commit constraints.txt if it passes.
 lock:
 	rm -rf .venv-lock && $(PY) -m venv .venv-lock
 	.venv-lock/bin/pip install -q --upgrade pip
-	.venv-lock/bin/pip install -q '.[test,fast,reports]'
+	.venv-lock/bin/pip install -q '.[test,fast,reports,browser]'
 	{ echo "# pip constraints: the versions the tests passed with (make lock regenerates; make install uses them)"; \
 	  echo "# $$(.venv-lock/bin/python -c 'import platform as p; print(p.python_implementation(), p.python_version(), p.system(), p.machine())')"; \
 	  .venv-lock/bin/pip freeze --all --exclude-editable | grep -v -i -E '^(propvent|setuptools|wheel)( @|==)'; } > $(LOCK)
@@ -39,7 +39,17 @@ test-unpinned:
 	.venv-unpinned/bin/pip install -q -e '.[test]'
 	PROPVENT_UNPINNED=1 .venv-unpinned/bin/python -m pytest
 
-.PHONY: install demo test lock test-unpinned
+# The web viewer in a real browser (issue 21 item 8, tests/test_browser.py; ~5 min on 2 cores, outside `make test`):
+# Playwright from the [browser] extra drives the system Chromium, which this does not install (Debian:
+# apt-get install chromium; elsewhere PROPVENT_CHROMIUM=PATH). Never `playwright install`.
+CHROMIUM ?= $(or $(PROPVENT_CHROMIUM),/usr/bin/chromium)
+
+browser-test: install
+	$(BIN)/pip install -q -c $(LOCK) -e '.[test,browser]'
+	@test -x '$(CHROMIUM)' || { echo "make browser-test: no Chromium at $(CHROMIUM): apt-get install chromium (or PROPVENT_CHROMIUM=PATH)"; exit 2; }
+	PROPVENT_CHROMIUM='$(CHROMIUM)' $(BIN)/python -m pytest -m browser tests/test_browser.py -rs
+
+.PHONY: install demo test lock test-unpinned browser-test
 
 # Everything behind the numbers of docs/results.md, in order (about 4 h on 2 cores, alone on the machine:
 # tuning ~1.5 h, evaluate ~30 min, control-eval ~40 min, the benchmarks ~20 min, the drill 30 min).

@@ -20,7 +20,9 @@ what it does expose, and what the tests read:
   per view, labelled with the view's name, and the events table's cells.
 - the page's screenshot (pixels), cropped to the panes' bounds from that tree.
 
-Checked: the viewer received the whole recording (its `seq` timeline ends at the recording's last sample);
+Checked: the viewer received the whole recording (its `seq` timeline ends at the recording's last sample, and
+the selection panel counts at least the rows the .rrd files hold: a timeline's range is complete long before
+the chunks in between have arrived);
 its blueprint holds exactly the views monitor.recording.thruster_blueprint defines (name, class, origin), all
 visible, none reporting an error; each of them is laid out as a pane of at least 100 x 100 points inside the
 page and its pixels are not blank; the state lanes are drawn in the states' colours (the true lane in none and
@@ -224,15 +226,36 @@ def expected_views(thruster: str = "fantasy/pod1") -> list:
     return list(walk(thruster_blueprint(thruster)))
 
 
+def click(page, tree: list[dict], label: str) -> None:
+    """A mouse click in the middle of the button the tree labels `label`."""
+    hits = [n["bounds"] for n in tree if n["role"] == "button" and n["label"] == label and n["bounds"]]
+    assert hits, f"no button {label!r} in the viewer"
+    x0, y0, x1, y1 = hits[0]
+    page.mouse.click((x0 + x1) / 2, (y0 + y1) / 2)
+
+
+def labelled_value(tree: list[dict], name: str) -> int | None:
+    """The number on the row the selection panel labels `name` (e.g. `Rows  380 150`), or None."""
+    heads = [n["bounds"] for n in tree if n["role"] == "label" and n["label"] == name and n["bounds"]]
+    if not heads:
+        return None
+    y = (heads[0][1] + heads[0][3]) / 2
+    values = [n for n in tree if n["role"] == "label" and n["bounds"] and n["bounds"][0] > heads[0][2]
+              and n["bounds"][1] <= y <= n["bounds"][3]]
+    digits = "".join(ch for ch in (values[0]["label"] or values[0]["value"] or "") if ch.isdigit()) if values else ""
+    return int(digits) if digits else None
+
+
 def panes(tree: list[dict]) -> dict:
     return {n["label"]: n["bounds"] for n in tree if n["role"] == "pane" and n["label"] and n["bounds"]}
 
 
 @pytest.fixture(scope="module")
 def viewer(web_url, demo_recording, tmp_path_factory):
-    """The page opened, waited on until the viewer holds the whole recording and has laid out every view,
-    its tree and a screenshot; then the selection panel opened by a click on its toggle, its tree and a second
-    screenshot (PROPVENT_BROWSER_SHOT: where to keep that one)."""
+    """The page opened and waited on until the viewer has laid out every view; the selection panel opened by a
+    click on its toggle and waited on until it counts every row of the recording: its tree and a screenshot
+    (PROPVENT_BROWSER_SHOT: where to keep that one); the panel closed again: the default layout's tree and
+    screenshot."""
     from playwright.sync_api import sync_playwright
     _, summary = demo_recording
     last_seq = summary["seq"][1]
@@ -253,43 +276,50 @@ def viewer(web_url, demo_recording, tmp_path_factory):
                 page.wait_for_function("() => !!window._handle", timeout=TIMEOUT * 1000)
                 v = Viewer(page)
                 state = tree = None
-                while time.monotonic() - t0 < TIMEOUT:
+                while time.monotonic() - t0 < TIMEOUT:             # the recording arrives, then the layout
                     assert not page.evaluate("() => window._handle.has_panicked()"), \
                         page.evaluate("() => window._handle.panic_message()")
                     state = v.state()
                     seq = [r["ranges"].get("seq") for r in state["recordings"] if r["ranges"].get("seq")]
                     if seq and seq[0][1] >= last_seq:
-                        tree = v.tree()          # servicing it paints a frame: the layout of the loaded data
+                        tree = v.tree()          # servicing it paints a frame
                         if names <= set(panes(tree)):
                             break
                     time.sleep(5)
                 else:
-                    pytest.fail(f"after {TIMEOUT:.0f} s the viewer has not shown the whole recording: state {state}, "
+                    pytest.fail(f"after {TIMEOUT:.0f} s the viewer has not laid out the recording: state {state}, "
                                 f"panes {sorted(panes(tree)) if tree else None}; page errors {errors}")
-                loaded = time.monotonic() - t0
-                time.sleep(5)
-                tree = v.tree()
-                image = v.screenshot(shot.with_name("default_layout.png"))
-                # as a user would: open the selection panel (its toggle's bounds from the tree), where the
-                # viewer shows the selected recording's properties
-                toggle = [n["bounds"] for n in tree if n["role"] == "button" and n["label"] == "Selection panel toggle"]
-                assert toggle, "no selection panel toggle in the viewer's top bar"
-                x0, y0, x1, y1 = toggle[0]
-                page.mouse.click((x0 + x1) / 2, (y0 + y1) / 2)
+                # as a user would: open the selection panel (a click on its toggle, found in the tree), where
+                # the viewer shows the recording's size and properties; wait there until it holds every row
+                # (a timeline's range is complete long before the chunks in between have arrived)
+                click(page, tree, "Selection panel toggle")
+                rows = None
                 while time.monotonic() - t0 < TIMEOUT:
                     selected = v.tree()
-                    if any(n["label"] == "PROPERTIES" for n in selected):
+                    rows = labelled_value(selected, "Rows")
+                    if rows is not None and rows >= summary["total_rows"]:
                         break
                     time.sleep(5)
                 else:
-                    pytest.fail("the selection panel did not open with the recording's properties")
+                    pytest.fail(f"after {TIMEOUT:.0f} s the viewer holds {rows} of the recording's "
+                                f"{summary['total_rows']} rows; page errors {errors}")
+                loaded = time.monotonic() - t0
                 time.sleep(5)
                 selected = v.tree()
                 with_panel = v.screenshot(shot)
-                print(f"\nviewer loaded the {DURATION_S} s recording in {loaded:.0f} s; screenshot {shot} "
-                      f"after {time.monotonic() - t0:.0f} s", file=sys.stderr)
+                click(page, selected, "Selection panel toggle")    # closed again: the default layout
+                while time.monotonic() - t0 < TIMEOUT:
+                    tree = v.tree()
+                    if "Selection panel" not in panes(tree):
+                        break
+                    time.sleep(5)
+                time.sleep(5)
+                tree = v.tree()
+                image = v.screenshot(shot.with_name("default_layout.png"))
+                print(f"\nviewer holds the {DURATION_S} s recording ({rows} rows) after {loaded:.0f} s; "
+                      f"screenshot {shot}; done after {time.monotonic() - t0:.0f} s", file=sys.stderr)
                 yield {"viewer": v, "state": v.state(), "tree": tree, "image": image, "selected": selected,
-                       "with_panel": with_panel, "loaded_s": loaded}
+                       "with_panel": with_panel, "loaded_s": loaded, "rows": rows}
             finally:
                 ctx.close()
     finally:
@@ -305,6 +335,7 @@ def test_the_viewer_holds_the_whole_recording(viewer, demo_recording):
     recs = [r for r in state["recordings"] if summary["recording_id"] in r["store_id"]]
     assert len(recs) == 1 and state["active"] == recs[0]["store_id"], state
     assert recs[0]["ranges"]["seq"] == tuple(summary["seq"])
+    assert viewer["rows"] >= summary["total_rows"]
 
 
 def test_the_blueprints_views_are_the_current_ones(viewer):

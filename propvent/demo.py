@@ -69,16 +69,25 @@ def _read_json(path: Path) -> dict:
         return {}
 
 
-def check_model(model, strategy: str = "predict", trigger_model=None) -> tuple[Path, list[str]]:
+def check_model(model, strategy: str = "predict", trigger_model=None, duration: float | None = None,
+                say=None) -> tuple[Path, list[str]]:
     """Load the model now (manifest, pipeline settings, the booster), and for the horizon strategy its
     trigger model: ValueError / FileNotFoundError with one line naming the file, before anything is
     started. Returns the model's path and the monitor arguments that name it and the trigger. Neither
-    given: the monitor's model follows the stream (monitor.live.stream_chains, both checked here), no arguments."""
+    given: the monitor's model follows the stream (monitor.live.stream_chains, both checked here), no
+    arguments; unless the run (`duration` s) is not longer than the MRU model's warm-up (60.5 s: the
+    heave estimate's settling), where it would decide nothing: then the drive-only model, and `say` tells why."""
     from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
     if model is None and trigger_model is None:
         from monitor.live import stream_chains
         chains = stream_chains(strategy, 1)
-        return chains["drive"].model_path, []
+        warm = chains["mru"].settings.warmup_seconds
+        if duration is None or duration > warm:
+            return chains["drive"].model_path, []
+        model = chains["drive"].model_path
+        if say:
+            say(f"demo: {duration:g} s is within the MRU model's {warm:.1f} s warm-up, so the monitor runs the "
+                f"drive-only model {config.shown(model)} (--duration {int(warm) + 60} or more: the model follows the stream)")
     _, manifest, path = load_model(config.model_path(model))
     if strategy != "horizon":
         return path, ["--model", str(path)]
@@ -91,7 +100,7 @@ def check_model(model, strategy: str = "predict", trigger_model=None) -> tuple[P
 def main(a) -> int:
     rt = config.load("runtime.toml")
     endpoint = net.check_loopback(a.listen or rt["zenoh"]["default_endpoint"])   # the demo stays on this machine
-    model, trigger_args = check_model(a.model, a.strategy, a.trigger_model)
+    model, trigger_args = check_model(a.model, a.strategy, a.trigger_model, a.duration, lambda t: print(t, flush=True))
     if a.zenoh_config:
         net.zenoh_config(a.zenoh_config)   # a broken config fails here, not in a child process
     rrd = a.rerun

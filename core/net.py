@@ -226,8 +226,11 @@ def open_session(config_file=None, listen=None, connect=None, mode=None, retry_s
 
 def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
     """kind "data" (samples, truth): default priority, blocking congestion control (no silent drops
-    after a VM stall, docs/sources.md 2); "control" (commands, heartbeats): real-time priority, blocking,
-    express (sent at once, not batched); "telemetry" (the monitor's state): dropped when the link is
+    after a VM stall, docs/sources.md 2); "control" (commands): real-time priority, blocking, express (sent
+    at once, not batched); "heartbeat": real-time priority, express, dropped where a link is congested: a
+    heartbeat is worth nothing late and the next one follows in 40 ms, while a blocking one waited in the
+    router behind a subscriber that stopped reading (up to [zenoh] router_block_close) and the plant fell
+    back (the drill's slow-subscriber fail-safes, issue 20 item 4); "telemetry" (the monitor's state): dropped when the link is
     congested, so a subscriber that stops reading can never stall the monitor's loop and silence its
     heartbeat (measured: a state subscriber paused ~1 s by its own garbage collector blocked the
     monitor's puts that long and the plant fell back)."""
@@ -235,10 +238,13 @@ def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
     if kind == "control":
         return session.declare_publisher(key_expr, encoding=enc, priority=zenoh.Priority.REAL_TIME,
                                          congestion_control=zenoh.CongestionControl.BLOCK, express=True)
+    if kind == "heartbeat":
+        return session.declare_publisher(key_expr, encoding=enc, priority=zenoh.Priority.REAL_TIME,
+                                         congestion_control=zenoh.CongestionControl.DROP, express=True)
     if kind == "telemetry":
         return session.declare_publisher(key_expr, encoding=enc, congestion_control=zenoh.CongestionControl.DROP)
     if kind != "data":
-        raise ValueError(f"publisher kind must be data, control or telemetry, not {kind!r}")
+        raise ValueError(f"publisher kind must be data, control, heartbeat or telemetry, not {kind!r}")
     return session.declare_publisher(key_expr, encoding=enc, congestion_control=zenoh.CongestionControl.BLOCK)
 
 

@@ -1199,7 +1199,7 @@ def run(a, prep: Prepared | None = None) -> dict:
         mons.append(mon)
         if match:
             names.append(name)
-        hb_pubs.append(net.publisher(session, keys["heartbeat"], "control"))
+        hb_pubs.append(net.publisher(session, keys["heartbeat"], "heartbeat"))
         tokens.append(session.liveliness().declare_token(f"{keys['alive']}/monitor/{sid}"))   # the drive knows its monitor
         index[keys["motor"]], index[keys["truth"]] = (0, k), (1, k)
         if match:

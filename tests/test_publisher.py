@@ -32,7 +32,7 @@ class FakeMonitor:
         self.session = net.open_session(conf, connect=endpoint)
         self.thruster = thruster
         self.cmd = net.publisher(self.session, KEY("cmd", thruster), "control")
-        self.hb = net.publisher(self.session, KEY("heartbeat", thruster), "control")
+        self.hb = net.publisher(self.session, KEY("heartbeat", thruster), "heartbeat")
         self.sid, self.token, self.thread, self.run = wire.new_id(), None, None, False
         self.hb_seq = 0
 

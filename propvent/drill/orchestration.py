@@ -49,6 +49,7 @@ class Drill:
         self.ep = f"tcp/127.0.0.1:{net.free_port()}"
         self.model = check_model(a.model)[0]
         from monitor.model_file import load_model, settings_for
+        self.mode_window = float(config.load("runtime.toml")["monitor"]["mode_window"])
         self.warmup_s = settings_for(load_model(self.model)[1]).warmup_seconds   # a restarted monitor's first decision
         self.procs: dict[str, subprocess.Popen] = {}
         self.logs = {}
@@ -232,7 +233,7 @@ class Drill:
         key = lambda n, t: wire.key(self.prefix, self.vessel, n, t)   # noqa: E731
         s = net.open_session(self.creds["monitor"], connect=self.ep)
         isid = wire.new_id()
-        hb = [net.publisher(s, key(n, "heartbeat"), "control") for n in self.names]
+        hb = [net.publisher(s, key(n, "heartbeat"), "heartbeat") for n in self.names]
         cmd = {n: net.publisher(s, key(n, "cmd"), "control") for n in self.names}
         t = time.monotonic()
         toks = [s.liveliness().declare_token(f"{key(n, 'alive')}/monitor/{isid}") for n in self.names]
@@ -279,9 +280,10 @@ class Drill:
             for n in self.names:
                 mot, head = self.watch.motor[n], self.watch.head[n]
                 if mot and head:
-                    # a mode lie only while the monitor has wanted normal for 1 s: else "adverse" may be what
-                    # it just told the drive (and then it is no lie the stream can tell)
-                    calm = time.monotonic() - self.watch.wanted_adverse[n] > 1.0
+                    # a mode lie only while the monitor has wanted normal for longer than its guard's
+                    # [monitor] mode_window (+1 s): else "adverse" may be what it told the drive within that
+                    # window, and then it is no lie the stream can tell (with 1 s, 35 of 72 were such, loaded host)
+                    calm = time.monotonic() - self.watch.wanted_adverse[n] > self.mode_window + 1.0
                     payload, cat = lie(mot[0], mot[1], head, mot[2] if calm else "adverse", cats[i % len(cats)])
                     if payload is not None:
                         self.pub_plant[(n, "motor")].put(payload)

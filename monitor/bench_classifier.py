@@ -5,6 +5,7 @@ the block path's cost per stage.
     python -m monitor.bench_classifier --monitor-path [--model default] [--cpu 1] [--gap-ms 1]
     python -m monitor.bench_classifier --rows-vs-block [--model default] [--gap-ms 1]
     python -m monitor.bench_classifier --blocks [--thrusters 1 4 40] [--block 1 10] [--model default] [--gap-ms 1]
+        [--strategy predict|horizon]
 
 Trains synthetic multi:softprob models (4 features, 4 classes, nthread=1) and times single-row
 calls with time.perf_counter_ns, GC disabled during each loop. Rows cycle through 1000 different
@@ -148,10 +149,10 @@ def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: 
 def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total: int = 4000) -> list[tuple]:
     """(what, us per row median, p90) for the model's compiled classifier: one row per call
     (`predict_proba_one`) and one `predict_proba` call per block of n rows."""
-    from monitor.model_file import load_model
-    booster, _, _ = load_model(model)
+    from monitor.model_file import load_model, settings_for
+    booster, manifest, _ = load_model(model)
     clf = Classifier(booster, backend="compiled")
-    X = _plant_features(4, 1000)[0].reshape(-1, clf.n_features)
+    X = _plant_features(4, 1000, settings=settings_for(manifest))[0].reshape(-1, clf.n_features)
     lists = [r.tolist() for r in X]
     out = [("predict_proba_one (1 row)", *time_calls(clf.predict_proba_one, lists, rows_total, gap_s=gap_s))]
     for n in blocks:
@@ -161,8 +162,9 @@ def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total:
     return out
 
 
-def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0):
-    """K real plant streams (the 32 conditions, repeated), their features, and raw samples."""
+def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0, settings=None):
+    """K real plant streams (the 32 conditions, repeated), their features (with `settings`: a model's
+    pipeline settings; default: the configured ones), and raw samples."""
     from monitor.pipeline import PipelineBank
     from plant_sim.plant import Plant
     from core import conditions, config
@@ -170,22 +172,28 @@ def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0):
     plant = Plant(config.plant_params(), [conds[k % len(conds)] for k in range(K)], "regular", seed, 1000.0)
     out = plant.step(warmup + samples)
     i_abc, speed, mode = out["i_abc"], out["speed_rpm"], out["mode"].astype(float)
-    feats = PipelineBank(K=K).update_block(i_abc, speed, mode)
+    feats = PipelineBank(settings, K=K).update_block(i_abc, speed, mode)
     return feats[:, warmup:], i_abc, speed, mode, out["t_sim"], warmup
 
 
-def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sample: bool = False) -> dict:
+def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sample: bool = False,
+           strategy: str = "predict") -> dict:
     """us per sample per stage of the monitor's block path (or, per_sample=True, its per-sample path)
-    for K thrusters in blocks of n samples."""
-    from monitor.model_file import load_model
-    from monitor.pipeline import FeaturePipeline, PipelineBank, PipelineSettings
+    for K thrusters in blocks of n samples. strategy "horizon": with the shipped trigger model of the
+    model's feature set, as the live monitor builds it."""
+    from monitor.model_file import check_trigger, load_model, settings_for, shipped_name
+    from monitor.pipeline import FeaturePipeline, PipelineBank
     from monitor.strategy import make_strategy
 
-    settings = PipelineSettings.from_config()
-    booster, _, _ = load_model(model, settings)
+    booster, manifest, _ = load_model(model)       # checked against, and run with, the model's own feature set
+    settings = settings_for(manifest)
     clf = Classifier(booster, backend="compiled")
-    _, i_abc, speed, mode, t_sim, warmup = _plant_features(K, samples)
-    strategies = [make_strategy("predict", settings=settings) for _ in range(K)]
+    _, i_abc, speed, mode, t_sim, warmup = _plant_features(K, samples, settings=settings)
+    trigger = None
+    if strategy == "horizon":
+        trig, thr, _ = check_trigger(shipped_name("horizon", settings.variant), settings)
+        trigger = (Classifier(trig, backend="compiled"), thr)
+    strategies = [make_strategy(strategy, settings=settings, trigger=trigger) for _ in range(K)]
     ns = dict.fromkeys(("features", "classifier", "strategy"), 0)
     clock = time.perf_counter_ns
     ts = t_sim[0].tolist()
@@ -244,6 +252,14 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     return out
 
 
+def floor(model: str, K: int, n: int, gap_s: float = 0.0, samples: int = 2000, repeat: int = 3,
+          per_sample: bool = False, strategy: str = "predict") -> dict:
+    """The arithmetic floor of K thrusters in blocks of n: `blocks` run `repeat` times, the median per stage
+    (us per sample; what `--blocks` prints and `propvent bench` divides the monitor's CPU by)."""
+    rs = [blocks(model, K, n, gap_s, samples, per_sample=per_sample, strategy=strategy) for _ in range(repeat)]
+    return {k: float(np.median([x[k] for x in rs])) for k in rs[0]}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=5000, help="timed calls per ONNX row")
@@ -259,6 +275,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--block", type=int, nargs="+", default=[1, 10], help="with --blocks: samples per block n")
     ap.add_argument("--samples", type=int, default=2000, help="with --blocks: timed samples per thruster")
     ap.add_argument("--repeat", type=int, default=3, help="with --blocks: runs per row (the median is shown)")
+    ap.add_argument("--strategy", choices=("predict", "horizon"), default="predict",
+                    help="with --blocks: the strategy (horizon: with the shipped trigger model)")
     args = ap.parse_args(argv)
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})   # before xgboost/onnxruntime start threads
@@ -270,16 +288,15 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  {name:<28} {med:8.2f} {p90:8.2f}")
         return
     if args.blocks:
-        print(f"monitor compute without Zenoh, model {args.model}, us per sample per stage (median of "
+        print(f"monitor compute without Zenoh, model {args.model}, strategy {args.strategy}, us per sample per stage (median of "
               f"{args.repeat} runs), {args.gap_ms:g} ms per sample between blocks")
         print(f"  {'K':>3} {'n':>3} {'path':<11} {'features':>9} {'classifier':>11} {'strategy':>9} {'total':>7}")
         for K in args.thrusters:
             for n in args.block:
                 runs = [("block", False)] + ([("per-sample", True)] if n == 1 else [])
                 for name, per in runs:
-                    rs = [blocks(args.model, K, n, args.gap_ms / 1e3, args.samples, per_sample=per)
-                          for _ in range(args.repeat)]
-                    r = {k: float(np.median([x[k] for x in rs])) for k in rs[0]}
+                    r = floor(args.model, K, n, args.gap_ms / 1e3, args.samples, args.repeat, per_sample=per,
+                              strategy=args.strategy)
                     print(f"  {K:>3} {n:>3} {name:<11} {r['features']:9.2f} {r['classifier']:11.2f} "
                           f"{r['strategy']:9.2f} {r['total']:7.2f}", flush=True)
         return

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from core import config, net, realtime, wire
+from core.series import percentiles
 from propvent.demo import propvent_cmd
 
 
@@ -138,17 +139,98 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
     }
 
 
+def run_floor(model, thrusters, batch, repeat=3) -> dict | None:
+    """The arithmetic floor of a run's shape, measured in this bench run: the monitor's own features,
+    classifier and strategy (the configured default, the one the bench's monitor runs) on K real plant
+    streams in blocks of `batch` (monitor.bench_classifier.floor, no Zenoh, no decoding), in a helper
+    process on the monitor's core. us per sample per stage and "total"; None if the helper failed."""
+    work = Path(tempfile.mkdtemp(prefix="propvent-bench-"))
+    strategy = config.load("strategy.toml")["switching"]["default"]
+    try:
+        p = subprocess.run([sys.executable, "-m", "propvent.bench", "floor", str(config.model_path(model)), str(thrusters),
+                            str(batch), str(repeat), strategy, str(work / "floor.json")],
+                           env=_env(1), capture_output=True, text=True, timeout=600)
+        f = _child(work / "floor.json", "floor")
+        if not f:
+            print(f"  arithmetic floor failed: {p.stderr[-2000:]}", file=sys.stderr)
+        return f or None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def with_floor(run: dict, floor: dict | None) -> dict:
+    """The run with its arithmetic floor and the monitor's CPU per sample over it."""
+    cpu, total = run.get("monitor_cpu_us_per_sample"), (floor or {}).get("total")
+    run["arithmetic_floor_us_per_sample"] = total
+    run["arithmetic_floor_stages_us"] = floor
+    run["monitor_cpu_over_floor"] = cpu / total if cpu is not None and total else None
+    return run
+
+
+# The issue's three ratio targets (issue 18), each at its shape (rate Hz, thrusters, batch).
+TARGETS = (
+    ("cpu_over_floor", (1000.0, 40, 10), "monitor CPU per sample <= 2 x the arithmetic floor"),
+    ("p99_vs_echo", (1000.0, 40, 10), "p99 scheduled time to state <= two batch periods + the echo's p99, 0 lost"),
+    ("p50_vs_echo", (1000.0, 1, 1), "p50 scheduled time to state - the bare echo's p50 <= 100 us"),
+)
+
+
+def _judged_run(runs, shape):
+    """The run a target is judged on: its own shape if measured, else the run of the same rate and
+    batch with the nearest thruster count (a stand-in); `block` receive before `spin`."""
+    rate, k, batch = shape
+    same = [r for r in runs if r["rate_hz"] == rate and r["batch"] == batch]
+    if not same:
+        return None
+    return min(same, key=lambda r: (abs(r["thrusters"] - k), -r["thrusters"], r["receive"] != "block"))
+
+
+def ratio_targets(runs, echoes) -> list[dict]:
+    """Each target with the run it is judged on, its value, its limit and whether it is met (None: not measured)."""
+    echo = {(e["rate_hz"], e["receive"]): e["one_way_us"] for e in echoes}
+    out = []
+    for key, shape, text in TARGETS:
+        rate, k, batch = shape
+        t = {"target": key, "text": text, "shape": f"{k} x {rate:g} Hz, batch {batch}", "run": None, "stand_in": None,
+             "value": None, "limit": None, "met": None}
+        out.append(t)
+        r = _judged_run(runs, shape)
+        e = echo.get((r["rate_hz"], r["receive"])) if r else None
+        if r is None or (key != "cpu_over_floor" and e is None):
+            continue
+        lo = r["latency_to_monitor_output_us"]
+        t["run"] = f"{r['thrusters']} x {r['rate_hz']:g} Hz, batch {r['batch']}, {r['receive']}"
+        t["stand_in"] = r["thrusters"] != k
+        if key == "cpu_over_floor":
+            t["value"], t["limit"] = r.get("monitor_cpu_over_floor"), 2.0
+        elif key == "p99_vs_echo":
+            t["value"], t["limit"] = lo["p99"], 2 * r["batch"] / r["rate_hz"] * 1e6 + e["p99"]
+        else:
+            t["value"], t["limit"] = lo["p50"] - e["p50"], 100.0
+        if t["value"] is not None and np.isfinite(t["value"]) and np.isfinite(t["limit"]):
+            t["met"] = bool(t["value"] <= t["limit"] and (key != "p99_vs_echo" or (r["lost"] == 0 and r["missing"] == 0)))
+    return out
+
+
+def targets_text(targets) -> list[str]:
+    """One line per target: its value, its limit, met yes/no (and the run it was judged on)."""
+    lines = []
+    for t in targets:
+        if t["met"] is None:
+            lines.append(f"- {t['text']} ({t['shape']}): not measured in this run")
+            continue
+        unit = "x" if t["target"] == "cpu_over_floor" else " us"
+        fmt = ".2f" if unit == "x" else ".0f"
+        where = f"on {t['run']}" + (f", a stand-in for {t['shape']}" if t["stand_in"] else "")
+        lines.append(f"- {t['text']}: {t['value']:{fmt}}{unit} against {t['limit']:{fmt}}{unit}, "
+                     f"met: {'yes' if t['met'] else 'no'} ({where})")
+    return lines
+
+
 def _plant_stats(run: dict) -> dict:
     """A bench run's plant figures in the plant's own statistics' names (core.realtime.plant_evidence)."""
     lat = run.get("publisher_lateness_us") or {}
     return {"lateness_us_p50": lat.get("p50"), "lateness_us_p99": lat.get("p99"), "failsafes": run.get("plant_failsafes", 0)}
-
-
-def _percentiles(v):
-    if not v:
-        return None
-    a = np.asarray(v)
-    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
 def _probe(ep, rate, timeout, out):
@@ -189,7 +271,7 @@ def _probe(ep, rate, timeout, out):
             except wire.WireError:
                 continue
             cmd_us.append((now - t0 - cmd["sample_seq"] * period) / 1e3)
-    config.write_json(out, {"probe": {"state_back_us": _percentiles(state_us), "command_back_us": _percentiles(cmd_us)}})
+    config.write_json(out, {"probe": {"state_back_us": percentiles(state_us), "command_back_us": percentiles(cmd_us)}})
 
 
 def run_echo(rate, duration, receive="block"):
@@ -209,6 +291,9 @@ def run_echo(rate, duration, receive="block"):
         raise RuntimeError(f"echo baseline failed: {s_err[-2000:]}")
     return {"rate_hz": rate, "receive": receive, "one_way_us": e["one_way_us"], "round_trip_us": s["round_trip_us"], "lost": s["lost"],
             "cpu_percent": {"source": s["cpu_percent"], "echo": e["cpu_percent"]}}
+
+
+_NO_TIMES = {"n": 0, "p50": float("nan"), "p99": float("nan")}     # an echo that saw nothing
 
 
 def _source(ep, rate, duration, out):
@@ -246,9 +331,7 @@ def _source(ep, rate, duration, out):
     pub.put(b"stop")
     time.sleep(0.2)
     session.close()
-    r = np.array(rtt) if rtt else np.array([np.nan])
-    config.write_json(out, {"source": {"round_trip_us": {"p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99))},
-                                       "lost": n - len(seen), "cpu_percent": cpu}})
+    config.write_json(out, {"source": {"round_trip_us": percentiles(rtt) or _NO_TIMES, "lost": n - len(seen), "cpu_percent": cpu}})
 
 
 def _echo(ep, timeout, receive, out):
@@ -272,9 +355,7 @@ def _echo(ep, timeout, receive, out):
         one_way.append((now - wire.unpack(b)["t_ns"]) / 1e3)
     cpu = 100.0 * (time.process_time() - cpu0) / max(1e-9, time.monotonic() - t0)
     session.close()
-    r = np.array(one_way) if one_way else np.array([np.nan])
-    config.write_json(out, {"echo": {"one_way_us": {"p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99))},
-                                     "cpu_percent": cpu}})
+    config.write_json(out, {"echo": {"one_way_us": percentiles(one_way) or _NO_TIMES, "cpu_percent": cpu}})
 
 
 def input_cost(model, n=3000, record=True) -> dict:
@@ -331,6 +412,11 @@ def markdown(res) -> str:
              *([f"**Real time:** {realtime.verdict(res['not_real_time'], res['load_average']['end'] or [])} (load "
                 f"average at the start: {realtime.load_text(res['load_average']['start'] or [])})", ""]
                if "not_real_time" in res else []),
+             *(["## Ratio targets (issue 18)", "",
+                "Judged in this run: the monitor's CPU per sample over the arithmetic floor (its features, classifier "
+                "and strategy alone on real plant streams of the run's shape, `monitor.bench_classifier.floor`, on the "
+                "monitor's core), latencies against the bare echo of the same rate and receive mode.", "",
+                *targets_text(res["targets"]), ""] if "targets" in res else []),
              "## Bare Zenoh echo (baseline, same run)", "",
              table(["rate Hz", "receive", "one-way p50", "one-way p99", "round trip p50", "lost"],
                    [[f"{e['rate_hz']:g}", e["receive"], f"{e['one_way_us']['p50']:.0f}", f"{e['one_way_us']['p99']:.0f}",
@@ -340,7 +426,8 @@ def markdown(res) -> str:
               "from the moment its classifier was ready until the plant was done, divided by the samples, and of it the "
               "main thread's (the Python loop: decode, pipeline, classifier, strategy, puts; the rest is Zenoh's threads); "
               "compute per sample is the wall time in its pipeline stages (the split below; it includes waits for the "
-              "core). The bench has no separate router: the monitor's session listens and routes (the demo and the "
+              "core); the arithmetic floor is the monitor's features, classifier and strategy alone on the run's shape "
+              "(above). The bench has no separate router: the monitor's session listens and routes (the demo and the "
               "drill run one).", ""]
     echo = {(e["rate_hz"], e["receive"]): e for e in res["echo"]}
     rows = []
@@ -348,13 +435,16 @@ def markdown(res) -> str:
         lo = r["latency_to_monitor_output_us"]
         e = echo.get((r["rate_hz"], r["receive"]))
         cpu, main = r.get("monitor_cpu_us_per_sample"), r.get("monitor_main_thread_cpu_us_per_sample")
+        fl, over = r.get("arithmetic_floor_us_per_sample"), r.get("monitor_cpu_over_floor")
         rows.append([r["thrusters"], r["batch"], f"{r['rate_hz']:g}", r["receive"],
                      f"{r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f}",
                      f"{'-' if cpu is None else f'{cpu:.1f}'} ({'-' if main is None else f'{main:.1f}'})",
+                     f"{'-' if fl is None else f'{fl:.1f}'} ({'-' if over is None else f'{over:.1f}x'})",
                      f"{r['monitor_compute_us_per_sample']:.1f}", f"{lo['p50']:.0f} / {lo['p99']:.0f}",
                      f"{(lo['p50'] - e['one_way_us']['p50']) if e else float('nan'):+.0f}", r["lost"], r["missing"]])
     lines.append(table(["thrusters", "batch", "rate Hz", "receive", "CPU % plant / monitor",
-                        "monitor CPU us/sample (main thread)", "monitor compute us/sample",
+                        "monitor CPU us/sample (main thread)", "arithmetic floor us/sample (CPU over it)",
+                        "monitor compute us/sample",
                         "scheduled time to state p50 / p99 us", "p50 vs echo", "lost", "missing"], rows))
     rows = []
     for r in res["runs"]:
@@ -420,6 +510,7 @@ def main(a) -> int:
     res = {"command": "propvent " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("propvent") else "propvent bench",
            "machine": f"{os.cpu_count()} cores, {os.uname().machine}, Python {sys.version.split()[0]}",
            "duration_s": a.duration, "echo": [], "runs": []}
+    floors: dict = {}
     load0 = realtime.load_average()
     print("bench: cost of good and hostile messages in the monitor", flush=True)
     res["input_cost"] = input_cost(a.model) if a.input_cost else None
@@ -432,13 +523,19 @@ def main(a) -> int:
                     print(f"bench: simulator + monitor at {rate:g} Hz x {k} thruster(s), batch {b or 'auto'} ({mode})",
                           flush=True)
                     try:
-                        res["runs"].append(run_pair(rate, k, a.duration, a.model, mode, batch=b))
+                        run = run_pair(rate, k, a.duration, a.model, mode, batch=b)
                     except RuntimeError as e:
                         print(f"  failed: {e}", file=sys.stderr)
+                        continue
+                    if (k, run["batch"]) not in floors:
+                        print(f"bench: arithmetic floor of {k} thruster(s) in blocks of {run['batch']}", flush=True)
+                        floors[k, run["batch"]] = run_floor(a.model, k, run["batch"])
+                    res["runs"].append(with_floor(run, floors[k, run["batch"]]))
     res["load_average"] = {"start": load0, "end": realtime.load_average()}
     res["not_real_time"] = realtime.echo_evidence(res["echo"]) + [
         f"the plant of the run at {r['rate_hz']:g} Hz x {r['thrusters']}: {why}"
         for r in res["runs"] for why in realtime.plant_evidence(_plant_stats(r), r["rate_hz"])]
+    res["targets"] = ratio_targets(res["runs"], res["echo"])
     res["sustained_at_1khz"] = sustained(res["runs"])
     if res["not_real_time"]:
         res["sustained_at_1khz"] += " (this run was not real time: see the real-time line above)"
@@ -474,6 +571,10 @@ if __name__ == "__main__":  # helper processes of the echo baseline
     role = sys.argv[1]
     if role == "source":
         _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
+    elif role == "floor":
+        from monitor.bench_classifier import floor
+        config.write_json(sys.argv[7], {"floor": floor(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]),
+                                                       repeat=int(sys.argv[5]), strategy=sys.argv[6])})
     elif role == "probe":
         _probe(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
     else:

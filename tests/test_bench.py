@@ -17,8 +17,13 @@ def test_bench_writes_its_tables(small_model, tmp_path):
         assert run["monitor_cpu_us_per_sample"] >= run["monitor_main_thread_cpu_us_per_sample"] > 0
         assert run["classifier_backend"] == "compiled"
         assert run["latency_back_at_plant_us"]["n"] >= 150          # every 10th sample's state came back
+        assert run["arithmetic_floor_us_per_sample"] > 0 and run["monitor_cpu_over_floor"] > 0   # issue 18's ratios
         assert set(run["stage_us_per_sample"]) == {"decode", "features", "classifier", "strategy", "publish", "logging"}
+    assert [t["target"] for t in res["targets"]] == ["cpu_over_floor", "p99_vs_echo", "p50_vs_echo"]
+    for t in res["targets"]:                        # 40 x 10 judged on the 2 x 10 run, 1 x 1 on 2 x 1: stand-ins
+        assert t["stand_in"] and isinstance(t["met"], bool) and t["value"] is not None and t["limit"] > 0
     md = (out / "bench.md").read_text()
+    assert "## Ratio targets (issue 18)" in md and "against" in md and "met: " in md
     assert "monitor-added p50 vs echo" in md and "Thrusters x batch" in md and "Thrusters at 1 kHz" in md
     assert md in r.stdout
     assert "**Real time:** " in md and "load average" in md and len(res["load_average"]["end"]) == 3   # issue 21 item 3

@@ -500,7 +500,7 @@ class Monitor:
     def attach_recorder(self, recorder, entity: str | None = None) -> None:
         """Log this thruster to `recorder` under `entity` (default self.entity: "<vessel>/<thruster>"):
         the static series styles (names, one colour per state) are sent now, once."""
-        from monitor.recording import series_styles
+        from monitor.recording_layout import series_styles
         self.recorder = recorder
         if entity is not None:
             self.entity = entity

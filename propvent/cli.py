@@ -463,7 +463,7 @@ COMMANDS = {
     "watch": ("the observer: live states, commands, plant modes and fail-safes, one line each", _watch,
               "propvent.watch:main"),
     "review": ("open a Rerun recording (--web: in a browser, for a machine without a display), or --summary to print "
-               "what it holds and its events", _review, "monitor.recording:cmd_review"),
+               "what it holds and its events", _review, "monitor.review:cmd_review"),
     "dataset": ("batch-generate Parquet datasets", _dataset, "propvent.cli:run_dataset"),
     "tune": ("POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)", _tune, "training.tune:tune_main"),
     "train": ("fit and save a model with its manifest", _train, "training.tune:train_main"),

@@ -19,7 +19,7 @@ import pytest
 from conftest import ROOT, propvent_cmd, run_propvent
 from monitor.live import BAD, Monitor
 from monitor.pipeline import FeaturePipeline, PipelineSettings
-from monitor.recording import recording_files, summarize_files
+from monitor.recording_read import recording_files, summarize_files
 from plant_sim.dataset import simulate
 from core import conditions, config, net, wire
 from core.constants import WARMING

@@ -1,4 +1,4 @@
-"""monitor.recording: batched Rerun logging, reading .rrd files back, `propvent review`."""
+"""monitor.recording (batched Rerun logging), monitor.recording_read (reading .rrd files back), monitor.review (`propvent review`)."""
 from __future__ import annotations
 
 import subprocess
@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.recording import Recorder, format_summary, summarize
+from monitor.recording import Recorder
+from monitor.recording_read import format_summary, summarize
 from propvent.cli import main as propvent_main
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -166,7 +167,7 @@ def test_review_is_a_cli_subcommand(recording, capsys):
 def test_segments_each_verify_and_review_shows_them_all(tmp_path, capsys):
     """A killed writer loses only its last segment: every finished one is a complete .rrd."""
     import time as _time
-    from monitor.recording import recording_files
+    from monitor.recording_read import recording_files
     rec = Recorder(tmp_path / "seg.rrd", flush_every=10, segment_s=0.2)
     for i in range(6):
         rec.log_rows(np.arange(i * 10, i * 10 + 10), np.arange(10) * 1e-3, {"signals/i_a": np.ones(10)})

@@ -1,11 +1,12 @@
-"""training.control_eval: metric definitions on hand-made series, a short closed loop with a small
-real model trained here, and the CLI writing both report files."""
+"""training.closed_loop, control_report, control_eval: metric definitions on hand-made series, a
+short closed loop with a small real model trained here, and the CLI writing both report files."""
 import json
 
 import numpy as np
 import pytest
 
-from training import control_eval as ce
+from core import series
+from training import closed_loop as cl, control_report as report
 
 RATE = 10.0  # hand-made series: 10 samples per second, so one sample = 0.1 s
 
@@ -17,49 +18,49 @@ MODE = np.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 1, 1, 0, 0, 0, 1, 1, 0, 0, 0])
 
 
 def test_runs_and_episodes():  # the shared definitions in core.series, as control_eval uses them
-    s, e = ce.runs([0, 1, 1, 0, 1])
+    s, e = series.runs([0, 1, 1, 0, 1])
     assert s.tolist() == [1, 4] and e.tolist() == [3, 5]
-    assert ce.full_events(LEVEL) == [(4, 6), (14, 16), (18, 19)]
-    assert ce.adverse_episodes(MODE) == [(3, 8), (10, 12), (15, 17)]
-    assert ce.switch_onsets(MODE).tolist() == [3, 10, 15]
-    assert ce.switch_onsets(MODE, start=4).tolist() == [10, 15]
-    assert ce.switch_onsets([1, 1, 0]).tolist() == [0]
+    assert series.full_events(LEVEL) == [(4, 6), (14, 16), (18, 19)]
+    assert series.adverse_episodes(MODE) == [(3, 8), (10, 12), (15, 17)]
+    assert series.switch_onsets(MODE).tolist() == [3, 10, 15]
+    assert series.switch_onsets(MODE, start=4).tolist() == [10, 15]
+    assert series.switch_onsets([1, 1, 0]).tolist() == [0]
 
 
 def test_ineffective_missed_late():
-    assert ce.ineffective_switches(MODE, LEVEL) == 1          # (10,12) sees no level 2
-    assert ce.ineffective_switches(MODE, LEVEL, start=11) == 0
-    assert ce.missed_events(LEVEL, MODE) == 1                  # (18,19): never adverse during it
+    assert series.ineffective_switches(MODE, LEVEL) == 1          # (10,12) sees no level 2
+    assert series.ineffective_switches(MODE, LEVEL, start=11) == 0
+    assert series.missed_events(LEVEL, MODE) == 1                  # (18,19): never adverse during it
     lam = np.zeros(len(LEVEL))
-    assert ce.late_events(LEVEL, lam) == 3                     # lam < 1 at every onset
+    assert series.late_events(LEVEL, lam) == 3                     # lam < 1 at every onset
     lam[4] = 1.0                                               # adverse fully active at the first onset
-    assert ce.late_events(LEVEL, lam) == 2
+    assert series.late_events(LEVEL, lam) == 2
     lam[14] = 1.0 - 1e-12                                      # float noise below 1 is "fully active"
-    assert ce.late_events(LEVEL, lam) == 1
-    assert ce.late_events(LEVEL, lam, start=15) == 1           # only the event at 18 counts
+    assert series.late_events(LEVEL, lam) == 1
+    assert series.late_events(LEVEL, lam, start=15) == 1           # only the event at 18 counts
 
 
 def test_lead_lag_prearmed():
-    ll = ce.lead_lag(MODE, LEVEL, RATE)
+    ll = series.lead_lag(MODE, LEVEL, RATE)
     assert ll["lead"] == [pytest.approx(0.1)]    # switch at 3, onset at 4, same ventilation episode (2,7)
     assert ll["lag"] == [pytest.approx(0.1)]     # onset at 14 in normal mode, switch at 15 during the event
     assert ll["prearmed"] == 0
     # adverse held over two ventilation episodes: the second event is pre-armed, no lead time
     level = np.array([1, 2, 0, 0, 1, 1, 2, 0])
     mode = np.ones(8, int)
-    ll = ce.lead_lag(mode, level, RATE)
+    ll = series.lead_lag(mode, level, RATE)
     assert ll["lead"] == [pytest.approx(0.1)] and ll["prearmed"] == 1
     # switch exactly at the onset: lead 0
-    assert ce.lead_lag([0, 0, 1, 1], [0, 1, 2, 0], RATE)["lead"] == [0.0]
+    assert series.lead_lag([0, 0, 1, 1], [0, 1, 2, 0], RATE)["lead"] == [0.0]
 
 
 def test_continuous_metrics_and_condition_metrics():
-    sd, ptp = ce.power_fluctuation(np.array([1.0, 3.0]) * 1e6, 10e6)
+    sd, ptp = cl.power_fluctuation(np.array([1.0, 3.0]) * 1e6, 10e6)
     assert sd == pytest.approx(10.0) and ptp == pytest.approx(20.0)
-    assert ce.overshoot_pct([50.0, 55.0, 49.0], 50.0) == pytest.approx(10.0)
+    assert cl.overshoot_pct([50.0, 55.0, 49.0], 50.0) == pytest.approx(10.0)
     n = len(LEVEL)
     lam = np.clip(np.cumsum(MODE) / 3.0, 0, 1)
-    m = ce.condition_metrics(MODE, lam, LEVEL, np.full(n, 2e6), np.full(n, 50.0), np.full(n, 2e5),
+    m = cl.condition_metrics(MODE, lam, LEVEL, np.full(n, 2e6), np.full(n, 50.0), np.full(n, 2e5),
                              rate=RATE, P_rated=10e6, ref_rpm=50.0)
     assert (m["switches"], m["ineffective"], m["full_events"], m["missed"]) == (3, 1, 3, 1)
     assert m["median_lead_s"] == pytest.approx(0.1) and m["median_lag_s"] == pytest.approx(0.1)
@@ -70,11 +71,11 @@ def test_continuous_metrics_and_condition_metrics():
 def test_torque_swing_is_the_torque_travel():
     # a triangle wave between 0.2 and 0.4 Q_rated, 1 cycle per 10 samples at 10 Hz: travel 0.4 Q_rated per s
     q = np.tile(np.r_[np.linspace(0.2, 0.4, 6), np.linspace(0.4, 0.2, 6)[1:-1]], 60) * 1e6
-    sd, travel = ce.torque_swing(q, 1e6, 10.0)
+    sd, travel = cl.torque_swing(q, 1e6, 10.0)
     assert sd == pytest.approx(np.std(q) / 1e4)
     assert travel == pytest.approx(0.4 * 60 * (len(q) - 1) / len(q), rel=1e-9)   # per minute, n - 1 steps
     n = len(LEVEL)
-    m = ce.condition_metrics(MODE, np.zeros(n), LEVEL, np.full(n, 1e6), np.full(n, 50.0), np.full(n, 1e5), rate=RATE,
+    m = cl.condition_metrics(MODE, np.zeros(n), LEVEL, np.full(n, 1e6), np.full(n, 50.0), np.full(n, 1e5), rate=RATE,
                              P_rated=10e6, ref_rpm=50.0, Q_m=np.full(n, 3e5), Q_rated=1e6)
     assert m["torque_sd_pct"] == pytest.approx(0.0, abs=1e-9) and m["torque_travel_per_min"] == 0.0
     assert m["speed_sd_pct"] == 0.0
@@ -82,7 +83,7 @@ def test_torque_swing_is_the_torque_travel():
 
 
 def test_aggregate_and_targets():
-    base = dict(ce.condition_metrics(MODE, np.zeros(len(LEVEL)), LEVEL, np.full(20, 1e6), np.full(20, 50.0),
+    base = dict(cl.condition_metrics(MODE, np.zeros(len(LEVEL)), LEVEL, np.full(20, 1e6), np.full(20, 50.0),
                                      np.full(20, 1e5), rate=RATE, P_rated=10e6, ref_rpm=50.0))
     rs = []
     for strat, ineff, missed, sd in (("never", 0, 3, 3.0), ("identify", 10, 0, 1.0), ("predict", 1, 0, 2.0)):
@@ -91,13 +92,13 @@ def test_aggregate_and_targets():
         if strat == "never":
             r.update(switches=0, lead_s=[], lag_s=[])
         rs.append(r)
-    summ = ce.summarise(rs)
+    summ = report.summarise(rs)
     assert summ["regular"]["all"]["identify"]["ineffective"] == 10
-    t = {x["key"]: x for x in ce.targets(summ["regular"])}
+    t = {x["key"]: x for x in report.targets(summ["regular"])}
     assert t["ineffective"]["reached"] and t["ineffective"]["reduction"] == pytest.approx(0.9)
     assert t["missed"]["reached"]
     assert t["power_sd"]["reached"] and t["power_sd"]["reduction"] == pytest.approx(1 / 3)
-    md = ce.render_markdown(summ, dict(conditions="3", seeds=[0], duration=30.0, warmup=5.0, rate=1000.0, block=10,
+    md = report.render_markdown(summ, dict(conditions="3", seeds=[0], duration=30.0, warmup=5.0, rate=1000.0, block=10,
                                        model="m.ubj", wall_s=1.0))
     assert "## regular sea" in md and "| predict |" in md and "**reached**" in md
 
@@ -108,11 +109,11 @@ def test_aggregate_and_targets():
 def closed_loop(small_model):
     from core import conditions, config
     conds = conditions.parse("12,7")
-    models = ce.Models(states=str(small_model))
+    models = cl.Models(states=str(small_model))
     out = {}
     level = None
     for s in ("never", "oracle", "predict"):
-        rs = ce.run_closed_loop(s, conds, "regular", 0, 25.0, models, keep_series=True, true_level=level)
+        rs = cl.run_closed_loop(s, conds, "regular", 0, 25.0, models, keep_series=True, true_level=level)
         if s == "never":
             level = np.stack([r["series"]["level"] for r in rs])
         out[s] = rs
@@ -131,14 +132,14 @@ def test_never_has_no_switches(closed_loop):
 def test_oracle_misses_nothing_and_switches_at_block_boundaries(closed_loop):
     for r in closed_loop["oracle"]:
         assert r["missed"] == 0
-        on = ce.switch_onsets(r["series"]["mode"])
+        on = series.switch_onsets(r["series"]["mode"])
         assert np.all(on % 10 == 0)                             # commands take effect at 10-sample block starts
     r3 = closed_loop["oracle"][0]
     assert r3["switches"] > 0 and r3["ineffective"] == 0 and r3["median_lead_s"] > 0
     # ventilation depends on the control, so the oracle acts on the look-ahead labels of its own run:
     # at its fixed point the labels it acted on are those of the levels it produced
     for r in closed_loop["oracle"]:
-        assert r["oracle_converged"] and 1 <= r["oracle_passes"] <= ce.ORACLE_PASSES
+        assert r["oracle_converged"] and 1 <= r["oracle_passes"] <= cl.ORACLE_PASSES
 
 
 def test_predict_runs_the_classifier(closed_loop):

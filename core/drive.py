@@ -9,7 +9,7 @@ operations (+ - * / sqrt) are correctly rounded everywhere; the one least-square
 exact rational arithmetic instead of LAPACK, whose last bits depend on the machine's BLAS kernels.
 Only `math.exp` (orbital_inflow_per_metre) is left to the C library, which may differ by an ulp
 between libm versions: the model manifest check compares derived floats with a relative tolerance
-(monitor/pipeline.py SETTING_RULES), so that ulp is never a refusal.
+(monitor/pipeline_settings.py SETTING_RULES), so that ulp is never a refusal.
 """
 from __future__ import annotations
 
@@ -102,5 +102,5 @@ def drive_model(plant: dict, torque_loss: dict) -> dict:
 
 
 # which of drive_model's values are computed (a relative tolerance when a manifest is checked) and which
-# are copied from the configs (compared exactly): monitor/pipeline.py SETTING_RULES reads this
+# are copied from the configs (compared exactly): monitor/pipeline_settings.py SETTING_RULES reads this
 DERIVED = ("k_t", "kq_coeffs", "va_nominal", "orbital_per_m", "R")

@@ -4,7 +4,7 @@ propeller's submergence.
 
 Each recursion is written once as plain arithmetic that works on Python floats and numpy arrays
 alike (principle 1; monitor/pipeline.py explains why that makes the drivers bit-for-bit equal), and
-each stage follows monitor/pipeline.py's `Stage` interface (step per sample, block per array).
+each stage follows monitor/stages.py's `Stage` interface (step per sample, block per array).
 
 Physics (SI; sign conventions: z up, torque and speed positive ahead):
 - `shaft_load_torque`: eq. (2) solved for the propeller's load, Q_p = Q_m - I_s domega/dt - k_omega
@@ -27,7 +27,7 @@ import math
 import numpy as np
 
 from core.drive import open_water_coefficient as horner   # the K_Q polynomial, one definition (Horner)
-from monitor.pipeline import Stage
+from monitor.stages import Stage
 
 TWO_PI = 2.0 * math.pi
 

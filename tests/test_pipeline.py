@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from monitor import pipeline as pl
+from monitor import pipeline as pl, stages
 from monitor.pipeline import (FeaturePipeline, PipelineBank, PipelineSettings, RollingRMS, Stage, SteadyKalman,
                               build_stages)
 from plant_sim.dataset import simulate
@@ -297,7 +297,7 @@ DESIGNS = [(1e-3, 4.0, 0.01)] + [(1e-3, q, r) for q, r in ((PipelineSettings.fro
 def test_kalman_gain_solves_the_riccati_equation(dt, q, r):
     """Steady state of the predict/update recursion: the prior covariance solves the DARE."""
     from scipy.linalg import solve_discrete_are
-    F, K = pl.design_kalman(dt, q, r)
+    F, K = stages.design_kalman(dt, q, r)
     H = np.array([[1.0, 0.0]])
     Q = np.array([[.25 * dt ** 4, .5 * dt ** 3], [.5 * dt ** 3, dt ** 2]]) * q
     P = solve_discrete_are(F.T, H.T, Q, np.array([[r * r]]))
@@ -347,7 +347,7 @@ def test_speed_thresholds_do_not_change_numbers(streams, monkeypatch, knob):
     i_abc, speed, mode, _ = streams
     outs = []
     for value in (0, 10 ** 6):
-        monkeypatch.setattr(pl, knob, value)
+        monkeypatch.setattr(stages if knob == "VECTOR_ROWS" else pl, knob, value)   # where each lives
         bank = PipelineBank(K=K_STREAMS)
         outs.append(np.concatenate([bank.update_block(i_abc[:, a:a + 1], speed[:, a:a + 1], mode[:, a:a + 1])
                                     for a in range(40)]

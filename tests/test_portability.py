@@ -15,7 +15,7 @@ import pytest
 from conftest import run_propvent
 from core import config, drive, net
 from monitor import model_file
-from monitor.pipeline import SETTING_RULES, PipelineSettings, differences
+from monitor.pipeline_settings import SETTING_RULES, PipelineSettings, differences
 
 SHIPPED = ("default", "motion", "horizon", "horizon-motion")
 

@@ -140,7 +140,7 @@ def zenoh_config(config_file: str | None = None, listen: str | None = None, conn
 
 
 # How long a connecting session keeps trying, for the whole process: set by `--connect-retry S` /
-# `--wait-forever` (propvent/cli.py) over what the caller passes (configs/runtime.toml connect_retry).
+# `--wait-forever` (propvent/options.py) over what the caller passes (configs/runtime.toml connect_retry).
 _CONNECT_RETRY: float | None = None
 WAIT_LINE_S = 3.0     # s, a "waiting for ..." line this often while a connection is not up [est]
 

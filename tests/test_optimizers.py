@@ -1,4 +1,4 @@
-"""Optimisers, Space, driver and Optuna trial store (training/optimizers.py, training/study.py).
+"""Optimisers, Space, driver and Optuna trial store (training/optimizers.py, search_space.py, search.py, study.py).
 
 Known functions only (no data, no XGBoost): a shifted sphere over the Space's unit encoding.
 """
@@ -9,7 +9,9 @@ import optuna
 import pytest
 
 from training import study as store
-from training.optimizers import NAMES, POPULATION, Space, load_settings, make_optimizer, minimize
+from training.optimizers import NAMES, POPULATION, load_settings, make_optimizer
+from training.search import minimize
+from training.search_space import Space
 
 SPACE = Space.from_config()                      # the 8-d XGBoost space of configs/tuning.toml
 SMALL = Space({                                  # 2 ints + 2 floats, one of each on a log scale

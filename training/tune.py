@@ -28,7 +28,9 @@ import numpy as np
 from core import config
 from monitor.pipeline import PipelineSettings
 from training import data, episodes, metrics, model
-from training.optimizers import NAMES, Space, minimize
+from training.optimizers import NAMES
+from training.search import minimize
+from training.search_space import Space
 
 REPORTS = Path("reports")   # outputs go to the current directory
 XGB_DEFAULTS = {"max_depth": 6, "min_child_weight": 1.0, "n_estimators": 100, "alpha": 0.0, "lambda": 1.0,

@@ -40,10 +40,16 @@ def full_events(level, start: int = 0) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(s, e) if a >= start]
 
 
+def ineffective_episode(level) -> bool:
+    """The one rule: an adverse episode is ineffective when no full ventilation occurs in it (the
+    levels of its samples); the closed-loop metrics and the live monitor's judgement both use it."""
+    return not bool(np.any(np.asarray(level) == FULL))
+
+
 def ineffective_switches(mode, level, start: int = 0) -> int:
     """Adverse episodes during which no full ventilation occurs (the switch did not pay off)."""
     level = np.asarray(level)
-    return sum(1 for a, b in adverse_episodes(mode, start) if not np.any(level[a:b] == FULL))
+    return sum(1 for a, b in adverse_episodes(mode, start) if ineffective_episode(level[a:b]))
 
 
 def late_events(level, lam, start: int = 0) -> int:

@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from core.constants import FULL, MODES, STATE_SHORT, WARMING, state_known_at_once
-from core.series import Histogram
+from core.series import Histogram, ineffective_episode
 from monitor.classifier import Classifier
 from monitor.model_file import check_trigger, load_model, settings_for, shipped_name
 from monitor.pipeline import PipelineBank, PipelineSettings
@@ -436,7 +436,7 @@ class Monitor:
                 continue   # its stream ended or it left the window: not judged
             lv = self.level[np.arange(on, off) % self.H]
             self.episodes_judged += 1
-            self.ineffective += not bool((lv == FULL).any())
+            self.ineffective += ineffective_episode(lv)
             if self.recorder is not None:
                 self._log_judgement(on, off, lv)
 

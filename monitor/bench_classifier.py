@@ -30,7 +30,8 @@ call per block of 10 / 40 / 400 rows (`predict_proba`), in us per row.
 --blocks runs the monitor's own objects on real plant streams (plant_sim.plant.Plant, K conditions):
 `PipelineBank.update_block` on (K, n) blocks, one `Classifier.predict_proba` call per block on the
 (K n, F) matrix with argmax, and the strategies per sample on plain floats, and prints us per
-sample per stage for every K and n (no Zenoh, no decoding; --gap-ms g sleeps g x n ms between blocks,
+sample per stage for every K and n (wall clock; "cpu": the thread's CPU time over the same loop, which
+a loaded machine does not inflate; no Zenoh, no decoding; --gap-ms g sleeps g x n ms between blocks,
 the pace of samples arriving at 1 kHz). The K = 1, n = 1 row is also timed on the per-sample path
 (`FeaturePipeline.update`, `predict_proba_one`).
 """
@@ -203,11 +204,15 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
         ia, sp, md = i_abc.tolist(), speed.tolist(), mode.tolist()
     else:
         bank = PipelineBank(settings, K)
+    cpu0 = None          # this thread's CPU time from the first timed block (a loaded machine's preemption
+                         # inflates the wall-clock stages, not this)
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
         for a in range(0, warmup + samples - n + 1, n):
             timed = a >= warmup
+            if timed and cpu0 is None:
+                cpu0 = time.thread_time_ns()
             if per_sample:
                 for j in range(a, a + n):
                     for k in range(K):
@@ -246,9 +251,11 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     finally:
         if gc_was_enabled:
             gc.enable()
+    cpu = time.thread_time_ns() - cpu0
     count = K * (samples // n) * n
     out = {k: v / count / 1e3 for k, v in ns.items()}
     out["total"] = sum(out.values())
+    out["cpu"] = cpu / count / 1e3       # CPU time of the whole timed loop (the stages and the loop itself)
     return out
 
 
@@ -290,7 +297,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.blocks:
         print(f"monitor compute without Zenoh, model {args.model}, strategy {args.strategy}, us per sample per stage (median of "
               f"{args.repeat} runs), {args.gap_ms:g} ms per sample between blocks")
-        print(f"  {'K':>3} {'n':>3} {'path':<11} {'features':>9} {'classifier':>11} {'strategy':>9} {'total':>7}")
+        print(f"  {'K':>3} {'n':>3} {'path':<11} {'features':>9} {'classifier':>11} {'strategy':>9} {'total':>7} {'cpu':>7}")
         for K in args.thrusters:
             for n in args.block:
                 runs = [("block", False)] + ([("per-sample", True)] if n == 1 else [])
@@ -298,7 +305,7 @@ def main(argv: list[str] | None = None) -> None:
                     r = floor(args.model, K, n, args.gap_ms / 1e3, args.samples, args.repeat, per_sample=per,
                               strategy=args.strategy)
                     print(f"  {K:>3} {n:>3} {name:<11} {r['features']:9.2f} {r['classifier']:11.2f} "
-                          f"{r['strategy']:9.2f} {r['total']:7.2f}", flush=True)
+                          f"{r['strategy']:9.2f} {r['total']:7.2f} {r['cpu']:7.2f}", flush=True)
         return
     if args.monitor_path:
         print(f"Monitor.process per sample, model {args.model}, us per stage, {args.gap_ms:g} ms between samples")

@@ -163,11 +163,13 @@ def run_floor(model, thrusters, batch, repeat=3) -> dict | None:
 
 
 def with_floor(run: dict, floor: dict | None) -> dict:
-    """The run with its arithmetic floor and the monitor's CPU per sample over it."""
-    cpu, total = run.get("monitor_cpu_us_per_sample"), (floor or {}).get("total")
-    run["arithmetic_floor_us_per_sample"] = total
+    """The run with its arithmetic floor and the monitor's CPU per sample over it. The floor is the CPU
+    time of the floor's loop per sample (CPU against CPU: on a loaded machine the wall-clock stages
+    count preemption too); arithmetic_floor_stages_us holds the wall-clock stages and their total."""
+    cpu, floor_cpu = run.get("monitor_cpu_us_per_sample"), (floor or {}).get("cpu")
+    run["arithmetic_floor_us_per_sample"] = floor_cpu
     run["arithmetic_floor_stages_us"] = floor
-    run["monitor_cpu_over_floor"] = cpu / total if cpu is not None and total else None
+    run["monitor_cpu_over_floor"] = cpu / floor_cpu if cpu is not None and floor_cpu else None
     return run
 
 

@@ -87,7 +87,8 @@ def markdown(res) -> str:
              *(["## Ratio targets (issue 18)", "",
                 "Judged in this run: the monitor's CPU per sample over the arithmetic floor (its features, classifier "
                 "and strategy alone on real plant streams of the run's shape, `monitor.bench_classifier.floor`, on the "
-                "monitor's core), latencies against the bare echo of the same rate and receive mode.", "",
+                "monitor's core; CPU time per sample against the monitor's CPU time), latencies against the bare echo of "
+                "the same rate and receive mode.", "",
                 *targets_text(res["targets"]), ""] if "targets" in res else []),
              "## Bare Zenoh echo (baseline, same run)", "",
              table(["rate Hz", "receive", "one-way p50", "one-way p99", "round trip p50", "lost"],

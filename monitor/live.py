@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from core.constants import FULL, MODES, STATE_SHORT, WARMING, state_known_at_once
-from core.series import Histogram
+from core.series import Histogram, ineffective_episode
 from monitor.classifier import Classifier
 from monitor.model_file import check_pipeline, check_trigger, load_model, settings_for, shipped_name
 from monitor.pipeline import PipelineBank, PipelineSettings
@@ -537,7 +537,7 @@ class Monitor:
                 continue   # its stream ended or it left the window: not judged
             lv = self.level[np.arange(on, off) % self.H]
             self.episodes_judged += 1
-            self.ineffective += not bool((lv == FULL).any())
+            self.ineffective += ineffective_episode(lv)
             if self.recorder is not None:
                 self._log_judgement(on, off, lv)
 
@@ -601,7 +601,7 @@ class Monitor:
     def attach_recorder(self, recorder, entity: str | None = None) -> None:
         """Log this thruster to `recorder` under `entity` (default self.entity: "<vessel>/<thruster>"):
         the static series styles (names, one colour per state) are sent now, once."""
-        from monitor.recording import series_styles
+        from monitor.recording_layout import series_styles
         self.recorder = recorder
         if entity is not None:
             self.entity = entity

@@ -10,7 +10,10 @@ separate processes over Zenoh on loopback. Measured, all from each sample's *sch
   a command at its next step, reported separately as "command applied");
 - per-stage monitor cost (decode, features, classifier, strategy, publish, logging), CPU % per
   process, losses (sequence gaps);
-- a bare Zenoh echo in the same run (source on core 0, echo on core 1) as the transport baseline.
+- a bare Zenoh echo in the same run (source on core 0, echo on core 1) as the transport baseline;
+- the arithmetic floor of every run's shape (the monitor's features, classifier and strategy alone,
+  monitor.bench_classifier.floor) and the issue-18 ratio targets judged on this run
+  (propvent/bench_report.py, with bench.md's tables).
 Timing on this VM is noisy (docs/sources.md): compare p50s and ratios within one run.
 """
 from __future__ import annotations
@@ -28,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from core import config, net, realtime, wire
+from core.series import percentiles
+from propvent.bench_report import latency_figure, markdown, ratio_targets, sustained
 from propvent.demo import propvent_cmd
 
 
@@ -138,17 +143,40 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
     }
 
 
+def run_floor(model, thrusters, batch, repeat=3) -> dict | None:
+    """The arithmetic floor of a run's shape, measured in this bench run: the monitor's own features,
+    classifier and strategy (the configured default, the one the bench's monitor runs) on K real plant
+    streams in blocks of `batch` (monitor.bench_classifier.floor, no Zenoh, no decoding), in a helper
+    process on the monitor's core. us per sample per stage and "total"; None if the helper failed."""
+    work = Path(tempfile.mkdtemp(prefix="propvent-bench-"))
+    strategy = config.load("strategy.toml")["switching"]["default"]
+    try:
+        p = subprocess.run([sys.executable, "-m", "propvent.bench", "floor", str(config.model_path(model)), str(thrusters),
+                            str(batch), str(repeat), strategy, str(work / "floor.json")],
+                           env=_env(1), capture_output=True, text=True, timeout=600)
+        f = _child(work / "floor.json", "floor")
+        if not f:
+            print(f"  arithmetic floor failed: {p.stderr[-2000:]}", file=sys.stderr)
+        return f or None
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def with_floor(run: dict, floor: dict | None) -> dict:
+    """The run with its arithmetic floor and the monitor's CPU per sample over it. The floor is the CPU
+    time of the floor's loop per sample (CPU against CPU: on a loaded machine the wall-clock stages
+    count preemption too); arithmetic_floor_stages_us holds the wall-clock stages and their total."""
+    cpu, floor_cpu = run.get("monitor_cpu_us_per_sample"), (floor or {}).get("cpu")
+    run["arithmetic_floor_us_per_sample"] = floor_cpu
+    run["arithmetic_floor_stages_us"] = floor
+    run["monitor_cpu_over_floor"] = cpu / floor_cpu if cpu is not None and floor_cpu else None
+    return run
+
+
 def _plant_stats(run: dict) -> dict:
     """A bench run's plant figures in the plant's own statistics' names (core.realtime.plant_evidence)."""
     lat = run.get("publisher_lateness_us") or {}
     return {"lateness_us_p50": lat.get("p50"), "lateness_us_p99": lat.get("p99"), "failsafes": run.get("plant_failsafes", 0)}
-
-
-def _percentiles(v):
-    if not v:
-        return None
-    a = np.asarray(v)
-    return {"n": int(a.size), "p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99))}
 
 
 def _probe(ep, rate, timeout, out):
@@ -189,7 +217,7 @@ def _probe(ep, rate, timeout, out):
             except wire.WireError:
                 continue
             cmd_us.append((now - t0 - cmd["sample_seq"] * period) / 1e3)
-    config.write_json(out, {"probe": {"state_back_us": _percentiles(state_us), "command_back_us": _percentiles(cmd_us)}})
+    config.write_json(out, {"probe": {"state_back_us": percentiles(state_us), "command_back_us": percentiles(cmd_us)}})
 
 
 def run_echo(rate, duration, receive="block"):
@@ -209,6 +237,9 @@ def run_echo(rate, duration, receive="block"):
         raise RuntimeError(f"echo baseline failed: {s_err[-2000:]}")
     return {"rate_hz": rate, "receive": receive, "one_way_us": e["one_way_us"], "round_trip_us": s["round_trip_us"], "lost": s["lost"],
             "cpu_percent": {"source": s["cpu_percent"], "echo": e["cpu_percent"]}}
+
+
+_NO_TIMES = {"n": 0, "p50": float("nan"), "p99": float("nan")}     # an echo that saw nothing
 
 
 def _source(ep, rate, duration, out):
@@ -246,9 +277,7 @@ def _source(ep, rate, duration, out):
     pub.put(b"stop")
     time.sleep(0.2)
     session.close()
-    r = np.array(rtt) if rtt else np.array([np.nan])
-    config.write_json(out, {"source": {"round_trip_us": {"p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99))},
-                                       "lost": n - len(seen), "cpu_percent": cpu}})
+    config.write_json(out, {"source": {"round_trip_us": percentiles(rtt) or _NO_TIMES, "lost": n - len(seen), "cpu_percent": cpu}})
 
 
 def _echo(ep, timeout, receive, out):
@@ -272,9 +301,7 @@ def _echo(ep, timeout, receive, out):
         one_way.append((now - wire.unpack(b)["t_ns"]) / 1e3)
     cpu = 100.0 * (time.process_time() - cpu0) / max(1e-9, time.monotonic() - t0)
     session.close()
-    r = np.array(one_way) if one_way else np.array([np.nan])
-    config.write_json(out, {"echo": {"one_way_us": {"p50": float(np.percentile(r, 50)), "p99": float(np.percentile(r, 99))},
-                                     "cpu_percent": cpu}})
+    config.write_json(out, {"echo": {"one_way_us": percentiles(one_way) or _NO_TIMES, "cpu_percent": cpu}})
 
 
 def input_cost(model, n=3000, record=True) -> dict:
@@ -318,95 +345,6 @@ def input_cost(model, n=3000, record=True) -> dict:
             "bad_mean_us": float(np.mean([x for v in by_cat.values() for x in v])) / 1e3, "recorder": record}
 
 
-def _p(d, key="p50"):
-    return float("nan") if not d else d[key]
-
-
-def markdown(res) -> str:
-    from core.markdown import table
-    lines = ["# propvent latency benchmark", "",
-             f"Machine: {res['machine']}. Command: `{res['command']}`. Duration {res['duration_s']:g} s per run. "
-             "All latencies from each sample's scheduled time; p50 / p99 in microseconds. `receive`: how the "
-             "monitor (and the echo) receive, `block` (wait) or `spin` (poll without sleeping, one busy core).", "",
-             *([f"**Real time:** {realtime.verdict(res['not_real_time'], res['load_average']['end'] or [])} (load "
-                f"average at the start: {realtime.load_text(res['load_average']['start'] or [])})", ""]
-               if "not_real_time" in res else []),
-             "## Bare Zenoh echo (baseline, same run)", "",
-             table(["rate Hz", "receive", "one-way p50", "one-way p99", "round trip p50", "lost"],
-                   [[f"{e['rate_hz']:g}", e["receive"], f"{e['one_way_us']['p50']:.0f}", f"{e['one_way_us']['p99']:.0f}",
-                     f"{e['round_trip_us']['p50']:.0f}", e["lost"]] for e in res["echo"]])]
-    lines += ["", "## Thrusters x batch (issue 11)", "",
-              "Per run: CPU % of a core of each process over the run; the monitor's CPU per sample is its process CPU "
-              "from the moment its classifier was ready until the plant was done, divided by the samples, and of it the "
-              "main thread's (the Python loop: decode, pipeline, classifier, strategy, puts; the rest is Zenoh's threads); "
-              "compute per sample is the wall time in its pipeline stages (the split below; it includes waits for the "
-              "core). The bench has no separate router: the monitor's session listens and routes (the demo and the "
-              "drill run one).", ""]
-    echo = {(e["rate_hz"], e["receive"]): e for e in res["echo"]}
-    rows = []
-    for r in res["runs"]:
-        lo = r["latency_to_monitor_output_us"]
-        e = echo.get((r["rate_hz"], r["receive"]))
-        cpu, main = r.get("monitor_cpu_us_per_sample"), r.get("monitor_main_thread_cpu_us_per_sample")
-        rows.append([r["thrusters"], r["batch"], f"{r['rate_hz']:g}", r["receive"],
-                     f"{r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f}",
-                     f"{'-' if cpu is None else f'{cpu:.1f}'} ({'-' if main is None else f'{main:.1f}'})",
-                     f"{r['monitor_compute_us_per_sample']:.1f}", f"{lo['p50']:.0f} / {lo['p99']:.0f}",
-                     f"{(lo['p50'] - e['one_way_us']['p50']) if e else float('nan'):+.0f}", r["lost"], r["missing"]])
-    lines.append(table(["thrusters", "batch", "rate Hz", "receive", "CPU % plant / monitor",
-                        "monitor CPU us/sample (main thread)", "monitor compute us/sample",
-                        "scheduled time to state p50 / p99 us", "p50 vs echo", "lost", "missing"], rows))
-    rows = []
-    for r in res["runs"]:
-        lo, bk, cmd = r["latency_to_monitor_output_us"], r["latency_back_at_plant_us"], r["command_back_us"]
-        e = echo.get((r["rate_hz"], r["receive"]))
-        added = lo["p50"] - e["one_way_us"]["p50"] if e else float("nan")
-        rows.append([f"{r['rate_hz']:g}", r["thrusters"], r["receive"], f"{lo['p50']:.0f} / {lo['p99']:.0f}", f"{added:+.0f}",
-                     f"{_p(bk):.0f} / {_p(bk, 'p99'):.0f}", f"{_p(cmd):.0f} ({cmd['n'] if cmd else 0})", r["lost"], r["missing"]])
-    lines += ["", "## Simulator + monitor: latency", "",
-              table(["rate Hz", "thrusters", "receive", "to monitor output p50 / p99", "monitor-added p50 vs echo",
-                     "state back at plant p50 / p99", "command back at plant p50 (n)", "lost", "missing"], rows)]
-    stages = list(res["runs"][0]["stage_us_per_sample"]) if res["runs"] else []
-    rows = [[f"{r['rate_hz']:g}", r["thrusters"], r["receive"], f"{r['monitor_compute_us_per_sample']:.1f}",
-             *(f"{v:.1f}" for v in r["stage_us_per_sample"].values()),
-             f"{r['cpu_percent']['sim']:.0f} / {r['cpu_percent']['monitor']:.0f}", f"{r['monitor_compute_percent']:.0f}"]
-            for r in res["runs"]]
-    lines += ["", "## Simulator + monitor: cost", "",
-              table(["rate Hz", "thrusters", "receive", "monitor compute us/sample", *stages, "CPU % sim / monitor",
-                     "monitor compute %"], rows)]
-    ic = res.get("input_cost")
-    if ic:
-        lines += ["", "## Cost of hostile input (Monitor.process, Rerun recorder on)", "",
-                  f"Good one-sample message: {ic['good_us_per_message']:.1f} us; hostile message, mean over the drill's "
-                  f"categories: {ic['bad_mean_us']:.1f} us ({ic['bad_mean_us'] / ic['good_us_per_message']:.2f}x).", "",
-                  table(["category", "us per message"], [[k, f"{v:.1f}"] for k, v in sorted(ic["bad_us_per_message"].items())])]
-    lines += ["", "Monitor compute % = time in the pipeline stages / wall time (in `spin` mode the CPU % is ~100 by design).",
-              "", f"**Thrusters at 1 kHz on this machine:** {res['sustained_at_1khz']}", ""]
-    return "\n".join(lines)
-
-
-def _monitor_load(r) -> float:
-    """% of a core the monitor needs: its CPU % when it blocks; when it spins (CPU ~100 % by design),
-    the time in its pipeline stages (this leaves out Zenoh's receive threads, so it is a lower bound)."""
-    return (r["monitor_compute_percent"] if r["receive"] == "spin" else r["cpu_percent"]["monitor"]) or 0.0
-
-
-def sustained(runs) -> str:
-    at1k = [r for r in runs if r["rate_hz"] == 1000]
-    if not at1k:
-        return "not measured (no 1 kHz run)"
-    ok = [r for r in at1k if r["lost"] == 0 and r["missing"] == 0 and _monitor_load(r) < 90
-          and r["latency_to_monitor_output_us"]["p99"] < 1e4]
-    best = max((r["thrusters"] for r in ok), default=0)
-    per = max(_monitor_load(r) / r["thrusters"] for r in at1k)
-    sim_per = max((r["cpu_percent"]["sim"] or 0) / r["thrusters"] for r in at1k)
-    est = int(90 // max(per, 1e-9))
-    return (f"{best} measured without loss and with p99 under 10 ms (largest tested count); ~{est} estimated for "
-            f"the monitor alone on its core from its load per thruster ({per:.1f} % of a core, worst mode); the "
-            f"simulator that stands in for the drives costs {sim_per:.1f} % of a core per thruster and is the "
-            f"harness's limit")
-
-
 def main(a) -> int:
     rates = [float(r) for r in a.rates.split(",")]
     counts = [int(k) for k in a.thrusters.split(",")]
@@ -420,6 +358,7 @@ def main(a) -> int:
     res = {"command": "propvent " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("propvent") else "propvent bench",
            "machine": f"{os.cpu_count()} cores, {os.uname().machine}, Python {sys.version.split()[0]}",
            "duration_s": a.duration, "echo": [], "runs": []}
+    floors: dict = {}
     load0 = realtime.load_average()
     print("bench: cost of good and hostile messages in the monitor", flush=True)
     res["input_cost"] = input_cost(a.model) if a.input_cost else None
@@ -432,13 +371,19 @@ def main(a) -> int:
                     print(f"bench: simulator + monitor at {rate:g} Hz x {k} thruster(s), batch {b or 'auto'} ({mode})",
                           flush=True)
                     try:
-                        res["runs"].append(run_pair(rate, k, a.duration, a.model, mode, batch=b))
+                        run = run_pair(rate, k, a.duration, a.model, mode, batch=b)
                     except RuntimeError as e:
                         print(f"  failed: {e}", file=sys.stderr)
+                        continue
+                    if (k, run["batch"]) not in floors:
+                        print(f"bench: arithmetic floor of {k} thruster(s) in blocks of {run['batch']}", flush=True)
+                        floors[k, run["batch"]] = run_floor(a.model, k, run["batch"])
+                    res["runs"].append(with_floor(run, floors[k, run["batch"]]))
     res["load_average"] = {"start": load0, "end": realtime.load_average()}
     res["not_real_time"] = realtime.echo_evidence(res["echo"]) + [
         f"the plant of the run at {r['rate_hz']:g} Hz x {r['thrusters']}: {why}"
         for r in res["runs"] for why in realtime.plant_evidence(_plant_stats(r), r["rate_hz"])]
+    res["targets"] = ratio_targets(res["runs"], res["echo"])
     res["sustained_at_1khz"] = sustained(res["runs"])
     if res["not_real_time"]:
         res["sustained_at_1khz"] += " (this run was not real time: see the real-time line above)"
@@ -452,28 +397,16 @@ def main(a) -> int:
     return 0
 
 
-def latency_figure(runs: list[dict], path: Path) -> Path | None:
-    """The latency CDF of every run (sample's scheduled time to the monitor's output), if matplotlib
-    is installed (the [reports] extra; it also comes with filterpy)."""
-    try:
-        from training import figures
-        figures.plt()
-    except RuntimeError:
-        print("bench: no matplotlib, no latency CDF (pip install -e '.[reports]')", file=sys.stderr)
-        return None
-    curves = {f"{r['rate_hz']:g} Hz x {r['thrusters']}, batch {r['batch'] or 'auto'}, {r['receive']}":
-              (r["latency_bins_us"]["upper_edges"], r["latency_bins_us"]["counts"]) for r in runs if r.get("latency_bins_us")}
-    if not curves:
-        return None
-    return figures.latency_cdf(curves, path, "propvent bench: latency to the monitor's output")
-
-
 if __name__ == "__main__":  # helper processes of the echo baseline
     from propvent.cli import pin_cpu
     pin_cpu()
     role = sys.argv[1]
     if role == "source":
         _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
+    elif role == "floor":
+        from monitor.bench_classifier import floor
+        config.write_json(sys.argv[7], {"floor": floor(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]),
+                                                       repeat=int(sys.argv[5]), strategy=sys.argv[6])})
     elif role == "probe":
         _probe(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
     else:

@@ -1089,7 +1089,9 @@ class Prepared:
             c.build()
         self.main = self.chains["drive" if self.auto else "given"]
         if getattr(a, "rerun", None):
-            import rerun  # noqa: F401 - its import (~0.7 s) out of a supervised restart's path
+            # imported here, not first in a forked incarnation: out of a restart's path (rerun ~0.7 s), and an
+            # incarnation runs the code its supervisor loaded even if the files change on disk meanwhile
+            import monitor.recording, monitor.recording_layout, rerun  # noqa: F401, E401
 
 
 class Heartbeat:

@@ -396,6 +396,8 @@ def drill(p, rt):
     p.add_argument("--load", type=nonneg_int, default=0, metavar="N",
                    help="N busy loops (one process each, normal priority) beside the drill's processes for the whole "
                         "run: a defined loaded host (issue 20 item 4)")
+    p.add_argument("--batch", type=batch_size, default=rt["publisher"]["batch"],
+                   help="samples per motor message of the drill's plant (configs/runtime.toml [publisher] batch)")
 
 
 def credentials(p, rt):

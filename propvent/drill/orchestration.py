@@ -98,6 +98,7 @@ class Drill:
                                "--rerun", str(self.work / "rec" / "drill.rrd"))
         else:
             cmd = propvent_cmd("sim", "--condition", self.a.condition, "--thrusters", str(self.a.thrusters),
+                               "--batch", str(getattr(self.a, "batch", 1)),
                                "--connect", self.ep, "--zenoh-config", self.creds["plant"],
                                "--summary-json", str(self.work / "sim.json"))
         self.procs[role] = subprocess.Popen(cmd, stdout=log, stderr=log, text=True)
@@ -304,6 +305,7 @@ class Drill:
         """The plant's identity floods every motor key with a stream id nobody started, at [drill]
         foreign_flood_rate for 5 s: the monitor must not adopt it and keep serving the real stream."""
         m0, p0 = self._snapshot("monitor"), self._snapshot("plant")
+        seen0 = self.watch.progress()
         t0 = time.monotonic()
         fsid = wire.new_id()
         msgs = [foreign_motor(fsid, j) for j in range(1000)]
@@ -322,21 +324,25 @@ class Drill:
         t1 = time.monotonic()
         self._count("foreign-id flood messages (plant identity)", sent)
         self._sleep(2.0)
+        seen1 = self.watch.progress()
         m1, p1 = self._snapshot("monitor"), self._snapshot("plant")
         if not (m0 and m0.get("sid") == m1.get("sid")):
             self.notes.append("foreign flood straddled a monitor restart: not counted")
             return
         c0, c1 = m0["counts"], m1["counts"]
-        plant_sent = (p1.get("samples", 0) - p0.get("samples", 0)) * len(self.names) if p0.get("sid") == p1.get("sid") else 0
+        # served: what the monitor decided over the flood and 2 s after it, against what the plant sent
+        # meanwhile, both read by the observer at the same two moments (the processes' own snapshots are
+        # taken a moment apart: 0.98-1.07 from them, on a loaded host)
+        both = [n for n in seen0 if n in seen1 and seen0[n][0] == seen1[n][0]]
+        plant_sent = sum(seen1[n][1] - seen0[n][1] for n in both)
+        decided = sum(seen1[n][2] - seen0[n][2] for n in both)
         self.flood_rounds.append({
             "sent": sent, "rate_per_s": round(sent / max(1e-9, t1 - t0)),
             "flooded": c1.get("flooded", 0) - c0.get("flooded", 0),
             "foreign_stream": c1.get("foreign_stream", 0) - c0.get("foreign_stream", 0),
             "streams_adopted": c1.get("streams", 0) - c0.get("streams", 0),
             "stream_ends": c1.get("stream_ends", 0) - c0.get("stream_ends", 0),
-            # samples the monitor processed / samples the plant sent between the snapshots (each snapshot is
-            # its own process's, a moment apart: a share near 1, not exactly)
-            "served": round((c1["samples"] - c0["samples"]) / max(1, plant_sent), 3),
+            "served": round(decided / plant_sent, 3) if plant_sent > 0 else None,
             "lost": c1["lost"] - c0["lost"],
             "plant_failsafes": p1.get("failsafes", 0) - p0.get("failsafes", 0) if p0.get("sid") == p1.get("sid") else None})
 

@@ -19,7 +19,8 @@ def score(d, segs, verified) -> dict:
         growth[r] = max((x[-1] - x[0] for x in by_pid.values() if len(x) > 1), default=None)
     res = {
         "command": f"propvent drill --duration {d.a.duration:g} --thrusters {d.a.thrusters}"
-                   + (f" --load {len(d.loaders)}" if d.loaders else ""),
+                   + (f" --load {len(d.loaders)}" if d.loaders else "")
+                   + (f" --batch {d.a.batch}" if getattr(d.a, "batch", 1) != 1 else ""),
         "thrusters": d.a.thrusters, "duration_s": d.a.duration, "faults": d.faults,
         "commands_applied_from_invalid_or_unauthorised": applied_forged,
         "crashes": d.crashes,
@@ -67,7 +68,7 @@ def insider(imp, lies, floods) -> dict:
         "real_samples_rejected_by_mode_lies": rejected(modes),
         "flood_sent": tot(floods, "sent"), "flood_streams_adopted": tot(floods, "streams_adopted"),
         "flood_stream_ends": tot(floods, "stream_ends"), "flood_lost": tot(floods, "lost"),
-        "flood_served_min": min((r["served"] for r in floods), default=None),
+        "flood_served_min": min((r["served"] for r in floods if r["served"] is not None), default=None),
         "flood_plant_failsafes": tot(floods, "plant_failsafes"),
     }
 

@@ -21,7 +21,7 @@ class Watch:
         self.guards = {n: StreamGuard(rate) for n in names}
         self.motor = {n: None for n in names}       # (sid, newest seq, mode, t)
         self.head = {n: None for n in names}        # (t_ns, t_sim, period_ns) of the newest sample
-        self.state = {n: None for n in names}       # (monitor sid, plant sid, t, the mode the monitor wants)
+        self.state = {n: None for n in names}       # (monitor sid, plant sid, t, the mode the monitor wants, sample seq)
         self.wanted_adverse = {n: 0.0 for n in names}   # when a state last said the monitor wants adverse
         self.hb = None                              # (monitor sid, t)
         self.hb_first: dict = {}                    # monitor sid -> its first heartbeat's arrival
@@ -68,7 +68,7 @@ class Watch:
         except wire.WireError:
             return
         n, t = self._name(s), time.monotonic()
-        self.state[n] = (st["sid"], st["plant_sid"], t, st["mode"])
+        self.state[n] = (st["sid"], st["plant_sid"], t, st["mode"], st["seq"])
         if st["state"] != WARMING:
             self.decided.setdefault((st["sid"], n), t)
         if st["mode"] != "normal":
@@ -99,3 +99,13 @@ class Watch:
         """When every thruster had a state past the warm-up from that monitor incarnation (None: not yet)."""
         ts = [self.decided.get((monitor_sid, n)) for n in self.names]
         return None if None in ts else max(ts)
+
+    def progress(self) -> dict:
+        """Per thruster (plant stream, the plant's newest seq, the newest seq the monitor decided), both as
+        this observer sees them now: one clock, so the monitor's lag shows as a share not served."""
+        out = {}
+        for n in self.names:
+            mot, st = self.motor[n], self.state[n]
+            if mot and st and st[1] == mot[0]:
+                out[n] = (mot[0], mot[1], st[4])
+        return out

@@ -151,7 +151,7 @@ def decode_tree(b: bytes) -> list[dict]:
 @pytest.fixture(scope="module")
 def demo_recording(tmp_path_factory):
     from core import net
-    from monitor.recording import recording_files, summarize_files
+    from monitor.recording_read import recording_files, summarize_files
     out = tmp_path_factory.mktemp("browser")
     rec = out / "demo"
     r = subprocess.run(propvent_cmd("demo", "--duration", str(DURATION_S), "--condition", "12",
@@ -218,7 +218,7 @@ class Viewer:
 
 def expected_views(thruster: str = "fantasy/pod1") -> list:
     import rerun.blueprint as rrb
-    from monitor.recording import thruster_blueprint
+    from monitor.recording_layout import thruster_blueprint
 
     def walk(c):
         for x in getattr(c, "contents", None) or []:

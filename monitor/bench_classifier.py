@@ -137,7 +137,7 @@ def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: 
                 for i in range(n + warmup)]
     for b in payloads[:warmup]:
         mon.process(b)
-    mon.stage_ns = dict.fromkeys(mon.stage_ns, 0)
+    mon.stage_ns.update(dict.fromkeys(mon.stage_ns, 0))     # in place: the monitor's detector adds to it
     for b in payloads[warmup:]:
         mon.process(b)
         if gap_s:

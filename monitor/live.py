@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import array
 import collections
-import copy
 import gc
 import json
 import logging
@@ -48,10 +47,10 @@ import numpy as np
 from core.constants import FULL, MODES, STATE_SHORT, WARMING, state_known_at_once
 from core.series import Histogram, ineffective_episode
 from monitor.classifier import Classifier
+from monitor.detector import Detector, features_block
 from monitor.model_file import check_pipeline, check_trigger, load_model, settings_for, shipped_name
 from monitor.pipeline import PipelineBank, PipelineSettings
 from monitor.stream_guard import FloodBudget, StreamGuard
-from monitor.strategy import make_strategy
 from core import config, net, wire
 
 log = logging.getLogger("propvent.monitor")
@@ -156,15 +155,17 @@ class Monitor:
             booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
         self.settings = settings or settings_for(self.manifest)
         self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
-        self.classifier = classifier or Classifier(booster)
-        if bank is not None and bank.settings != self.settings:
-            raise ValueError(f"{name}: the pipeline bank was built with other settings than the model's")
-        self.bank = bank if bank is not None else PipelineBank(self.settings, 1)
-        self.row = int(row)
-        if not 0 <= self.row < self.bank.K:
-            raise ValueError(f"{name}: row {row} is not in a bank of {self.bank.K} thrusters")
-        self.trigger = trigger
         self.strategy_name = strategy
+        self.stage_ns = dict.fromkeys(STAGES, 0)
+        # the detection loop (monitor/detector.py): one per model chain, this thruster's row of its bank
+        if chains is not None:
+            self.detectors = {k: Detector(strategy, c.settings, c.classifier, c.trigger, c.bank, row,
+                                          stage_ns=self.stage_ns, name=name) for k, c in chains.items()}
+        else:
+            self.detectors = {"given": Detector(strategy, self.settings, classifier or Classifier(booster), trigger,
+                                                bank if bank is not None else PipelineBank(self.settings, 1), row,
+                                                stage_ns=self.stage_ns, name=name)}
+        self.det = self.detectors["drive" if chains is not None else "given"]
         self.recorder = None
         self.publish_cmd, self.publish_state = publish_cmd, publish_state
         self.decimate = max(1, int(decimate_state))
@@ -181,7 +182,6 @@ class Monitor:
         self.counts = {"samples": 0, "messages": 0, "lost": 0, "gaps": 0, **dict.fromkeys(BAD, 0), "streams": 0,
                        "stream_ends": 0, "commands": 0, "resends": 0, "truth_messages": 0, "truth_early": 0,
                        "contested": 0, "mru_dropouts": 0}
-        self.stage_ns = dict.fromkeys(STAGES, 0)
         # evaluation history in rings indexed by seq % H (bounded, O(1) per sample): valid for the
         # window newest - H + 1 .. newest of the current stream
         self.H = int(mcfg["history_samples"])
@@ -212,19 +212,27 @@ class Monitor:
         self.entity = name if entity is None else entity
         self._warned = 0
         self._bad_logged = dict.fromkeys(BAD, 0)     # counts already written to Rerun
-        # a fresh strategy, made once: a stream reset copies it and resets this thruster's row of the bank
-        # (the filters were designed once, with the bank), so the loop never stalls (a stall would
-        # silence the heartbeat)
-        self._fresh = make_strategy(self.strategy_name, settings=self.settings, trigger=trigger)
-        self._fresh_of = {k: (self._fresh if k == "drive" else
-                              make_strategy(self.strategy_name, settings=c.settings, trigger=c.trigger))
-                          for k, c in (chains or {}).items()}
         # the stream's own history (monitor/stream_guard.py); flood, flood_key: the process's FloodBudget
         self.guard = StreamGuard(self.rate, self.fallback, mcfg)
         self.flood, self.flood_key = None, None
         self._reset_stream(None)
         if recorder is not None:
             self.attach_recorder(recorder)
+
+    # the detection loop of the chain in use: its bank and row, classifier, trigger and strategy
+    bank = property(lambda self: self.det.bank)
+    row = property(lambda self: self.det.row)
+    trigger = property(lambda self: self.det.trigger)
+    strategy = property(lambda self: self.det.strategy)
+    warming = property(lambda self: self.det.warming)
+
+    @property
+    def classifier(self):
+        return self.det.classifier
+
+    @classifier.setter
+    def classifier(self, clf):           # another backend of the same model (monitor/bench_classifier.py)
+        self.det.classifier = clf
 
     # --- streams ---------------------------------------------------------------------------------
     def _reset_stream(self, sid, now: int = 0) -> None:
@@ -237,10 +245,7 @@ class Monitor:
             self.pred[:] = 0                   # 3 x history_samples bytes, ~1 ms each, so not at every start
             self.truth[:] = 0
             self.level[:] = -1
-        self.bank.reset(self.row)
-        self.strategy = copy.deepcopy(self._fresh)
-        self.warming = False          # the strategy warms up from the stream's first sample (WarmingUp)
-        self._warm_gap_seq = 1 << 62  # set by a gap: the seq after which the warm-up restarts
+        self.det.reset()              # filters and strategy afresh: it warms up from the stream's first sample
         self.mode = "normal"
         self.plant_mode = None       # the mode the plant's samples report (its fail-safe shows as a change to normal)
         self.plant_sid = sid
@@ -258,11 +263,9 @@ class Monitor:
         """Run the chain `key` ("mru", "drive") from the next sample; the caller resets its filters and
         strategy (a stream start, or `_mru_dropout`)."""
         c = self.chains[key]
-        self.chain = key
+        self.chain, self.det = key, self.detectors[key]
         self.manifest, self.model_path, self.settings = c.manifest, c.model_path, c.settings
-        self.classifier, self.trigger, self.bank = c.classifier, c.trigger, c.bank
         self.needs_mru = c.needs_mru
-        self._fresh = self._fresh_of[key]
 
     def _choose(self, m: wire.Motor) -> None:
         """A stream starts: the model its samples support."""
@@ -278,10 +281,7 @@ class Monitor:
         self.counts["mru_dropouts"] += 1
         self.flush_log()
         self._use("drive")
-        self.bank.reset(self.row)
-        self.strategy = copy.deepcopy(self._fresh)
-        self.warming = False
-        self._warm_gap_seq = 1 << 62
+        self.det.reset()
         text = (f"MRU channel lost at seq {m.seq} (stream {m.sid}): continuing on the drive-only model "
                 f"{config.shown(self.model_path)} after its {self.settings.warmup_seconds:.2f} s warm-up (drive in "
                 f"normal mode meanwhile)")
@@ -364,7 +364,7 @@ class Monitor:
             self.counts["gaps"] += 1
             self.counts["lost"] += v.gap
             self._clear(first - v.gap, first - 1)
-            self._warm_gap_seq = first - 1        # decide: the features warm up again from `first`
+            self.det.gap()                        # the features warm up again from `first`
         self.newest, self.newest_ns, self.last_msg_ns = last, now, now
         self.stage_ns["decode"] += time.perf_counter_ns() - t0
         return m
@@ -389,59 +389,42 @@ class Monitor:
     def _one_sample(self, m: wire.Motor):
         """`features` of a one-sample message on the per-sample path: plain floats, no numpy (bit-for-bit
         the block path's numbers, monitor/pipeline.py)."""
-        ta = time.perf_counter_ns()
         a, b, c, w = m.rows[0]
-        FS = [self.bank.update(self.row, (a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)]
-        RMS = (self.bank.last_value("i_rms_raw"),)
-        tb = time.perf_counter_ns()
-        PS = [self.classifier.predict_proba_one(FS[0])]
-        self.stage_ns["features"] += tb - ta
-        self.stage_ns["classifier"] += time.perf_counter_ns() - tb
-        return FS, RMS, PS
+        return self.det.one((a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)
 
     def decide(self, m: wire.Motor, FS, RMS, PS) -> None:
         """The samples of one accepted message, in order, from their features and class probabilities:
-        strategy per sample (a command leaves as soon as a sample decides one; states published every
-        `decimate`-th sample), then per message the accuracy rings, counts, latency (each sample's
-        scheduled time to the decision of the message's last sample) and the recording."""
-        strat, n, seq0, period = self.strategy, m.n, m.seq, m.period_ns
+        the detector's strategy (monitor/detector.py), then a command for each sample that decided one
+        and states published every `decimate`-th sample, then per message the accuracy rings, counts,
+        latency (each sample's scheduled time to the decision of the message's last sample) and the
+        recording."""
+        n, seq0, period = m.n, m.seq, m.period_ns
         dt = period * 1e-9
         rec = self.recorder is not None
         pub = self.publish_state is not None
         now_ns, perf = time.monotonic_ns, time.perf_counter_ns
         sn = self.stage_ns
         tc = perf()
-        states = [p.index(max(p)) + 1 for p in PS]
-        warming = getattr(strat, "warming", None)
-        if warming is not None:
-            if m.seq > self._warm_gap_seq:             # the first sample after a gap: the features restart
-                strat.restart(m.t_sim)
-                self._warm_gap_seq = 1 << 62
-            if warming(m.t_sim):                       # no decision before the features are valid
-                if not self.warming:
-                    self.warming = True
-                    log.info("%s: warming up for %.2f s (the features' longest window and the filters' settling)",
-                             self.name, strat.seconds)
-                states = [WARMING if warming(m.t_sim + j * dt) else states[j] for j in range(n)]
-            elif self.warming:
-                self.warming = False
+        det = self.det
+        was = det.warming
+        states, modes = det.decide([m.t_sim + j * dt for j in range(n)], FS, PS)
+        if det.warming != was:
+            if det.warming:
+                log.info("%s: warming up for %.2f s (the features' longest window and the filters' settling)",
+                         self.name, det.strategy.seconds)
+            else:
                 log.info("%s: warm from seq %d: deciding", self.name, m.seq)
-        modes = [] if rec else None
         t_pub = 0
-        for j in range(n):
-            seq, state = seq0 + j, states[j]
-            t_sim = m.t_sim + j * dt
-            mode = strat.update(t_sim, state, FS[j])
+        for j in range(n):        # a command for each sample that decided one, states every decimate-th
+            seq, state, mode = seq0 + j, states[j], modes[j]
             if mode != self.mode:
-                self._command(mode, state, seq, t_sim, switch=True)
+                self._command(mode, state, seq, m.t_sim + j * dt, switch=True)
             if pub and seq % self.decimate == 0:
                 tp = perf()
                 t_ns = m.t_ns + j * period
                 self.publish_state(wire.pack(wire.monitor_state(self.sid, self.plant_sid, seq, t_ns, PS[j], state, mode,
                                                                 (now_ns() - t_ns) / 1e3)))
                 t_pub += perf() - tp
-            if rec:
-                modes.append(mode)
         if mode != m.mode and now_ns() - self.cmd_seq_sent_ns > self.resend_ns:   # the plant shows another mode:
             self._command(mode, states[-1], seq0 + n - 1, m.t_sim + (n - 1) * dt, switch=False)   # say it again
         if rec and m.mode != self.plant_mode and self.plant_mode is not None and m.mode == self.fallback != mode:
@@ -841,23 +824,13 @@ def features_of(mons: list, msgs: list) -> list:
         if n == 1 and len(idx) == 1:
             out[idx[0]] = mons[idx[0]]._one_sample(msgs[idx[0]])
             continue
-        ta = time.perf_counter_ns()
-        first = mons[idx[0]]
-        bank, clf = first.bank, first.classifier
         X = np.frombuffer(b"".join([msgs[i]._x for i in idx]), "<f8").reshape(len(idx), n, wire.NCOL)   # (g, n, 4)
         mode = np.array([[1.0 if msgs[i].mode == "adverse" else 0.0] for i in idx]).repeat(n, axis=1)
         acc = np.array([[r[0] for r in msgs[i].mru] for i in idx]) if mru else None
-        F = bank.update_block(X[:, :, :3], X[:, :, 3], mode, rows=[mons[i].row for i in idx], extra=("i_rms_raw",),
-                              acc_z=acc)
-        g, _, nf = F.shape
-        tb = time.perf_counter_ns()
-        P = clf.predict_proba(F[:, :, :-1].reshape(g * n, nf - 1)).reshape(g, n, -1).tolist()
-        tc = time.perf_counter_ns()
-        FS, RMS = F[:, :, :-1].tolist(), F[:, :, -1].tolist()
+        F, P = features_block([mons[i].det for i in idx], X[:, :, :3], X[:, :, 3], mode, acc, extra=("i_rms_raw",))
+        FS, RMS, PS = F[:, :, :-1].tolist(), F[:, :, -1].tolist(), P.tolist()
         for j, i in enumerate(idx):
-            out[i] = (FS[j], RMS[j], P[j])
-            mons[i].stage_ns["features"] += (tb - ta) // g
-            mons[i].stage_ns["classifier"] += (tc - tb) // g
+            out[i] = (FS[j], RMS[j], PS[j])
     return out
 
 

@@ -3,18 +3,18 @@ when the monitor says so actually help, and does predicting full ventilation (th
 switch less often in vain than switching on any ventilation?
 
 Loop (`run_closed_loop`): one batch `Plant` steps all n conditions together in blocks of `block`
-samples (default 10 = 10 ms at 1 kHz). After each block, sample by sample and condition by
-condition, the monitor's own objects run: `monitor.pipeline.FeaturePipeline.update` (one per
-condition), one batched `monitor.classifier.Classifier.predict_proba` call per sample on the (n, n_features)
-feature rows of all conditions, and the strategy object of `monitor.strategy.make_strategy`
-(one per condition; nothing is re-implemented here). The mode a strategy holds at the end of a block
+samples (default 10 = 10 ms at 1 kHz). After each block the monitor's own loop runs on it,
+`monitor.detector.step_block` over one `monitor.detector.Detector` per condition (their filters rows
+of one `PipelineBank`, one batched classifier call on the (n block, n_features) feature rows, then
+each condition's strategy of `monitor.strategy.make_strategy` sample by sample; nothing is
+re-implemented here). The mode a strategy holds at the end of a block
 is applied with `plant.set_mode(mode, which=c)` at the next block boundary, so a decision reaches
 the plant 1-10 samples (at most 10 ms at the defaults) after the sample that caused it, like a
 command over the wire.
 
 Warm-up (issue 19): runs count from the first sample of each stream, as the live monitor meets it. The
-strategy objects exist from t = 0 and each is wrapped in `monitor.strategy.WarmingUp`, exactly as in
-the live monitor: no decision (normal mode) until the pipeline's features are valid
+strategy objects exist from t = 0 and each is wrapped in `monitor.strategy.WarmingUp` by the same
+Detector as in the live monitor: no decision (normal mode) until the pipeline's features are valid
 (PipelineSettings.warmup_seconds). `--warmup S` (default 0) still lets a run skip its first S s, both
 from acting and from counting, for comparison with earlier reports (which used 5 s).
 
@@ -238,8 +238,8 @@ def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duratio
 def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rate, block, warmup, params,
                      true_level, strategy_cfg, keep_series, progress) -> tuple[list[dict], np.ndarray]:
     """One closed-loop pass: (results per condition, the level series (n, N) of this run)."""
+    from monitor.detector import Detector, features_block, step_block
     from monitor.pipeline import PipelineBank, PipelineSettings
-    from monitor.strategy import make_strategy
     from plant_sim.plant import Plant
     from plant_sim.truth import category, label_states
     from core import config
@@ -278,10 +278,13 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
 
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     plant = Plant(params, conditions, sea, seed, rate)
-    # the monitor's own pipeline for all n conditions, one block call per plant block (bit-for-bit the
-    # per-sample features: monitor/pipeline.py); the mode a block ran in is known at its start
+    # the monitor's own loop (monitor/detector.py), one Detector per condition, their filters rows of one
+    # bank: one block call per plant block (bit-for-bit the per-sample features: monitor/pipeline.py);
+    # the mode a block ran in is known at its start
     bank = PipelineBank(settings, n) if strategy_name in FEATURE_STRATEGIES else None
-    strats = None   # created at the first block after the warm-up (see the module docstring)
+    dets = None if strategy_name == "never" else [
+        Detector(strategy_name, settings, clf, trigger, bank, c, strategy_cfg=scfg, plant_params=params)
+        for c in range(n)]
     applied = ["normal"] * n
     modes = list(applied)
     keys_f = ("lam", "P_m", "shaft_rpm", "T_p", "u", "Q_m") + (("h_over_R", "beta_T") if keep_series else ())
@@ -295,51 +298,32 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
     names = list(settings.feature_names)
     if clf is not None and clf.n_features != len(names):
         raise ValueError(f"the model takes {clf.n_features} features, the pipeline gives {len(names)} ({names})")
-    ones = [1] * n
-    rng_c = range(n)
     done = 0
     while done < N:
         m = min(block, N - done)
         out = plant.step(m)
         for k in buf:
             buf[k][:, done:done + m] = out[k]
-        if strategy_name != "never":
-            if strats is None and done >= w0:
-                strats = [make_strategy(strategy_name, scfg, params, settings, trigger) for _ in range(n)]
-            ts = out["t_sim"][0].tolist()
-            F = None
-            if bank is not None:   # applied[c]: the mode the drive runs in during this block
-                F = bank.update_block(out["i_abc"], out["speed_rpm"], np.repeat(np.array(applied)[:, None], m, axis=1),
-                                      acc_z=out["acc_z_stern"])
-            if irms is not None:
-                irms[:, done:done + m] = F[:, :, k_irms]
-            if strats is None:     # warm-up: only the pipelines run (they settle)
-                done += m
-                if progress is not None:
-                    progress.update(m / rate)
-                continue
-            ST = None
-            if clf is not None:    # one classifier call for the whole block
-                P = clf.predict_proba(F.reshape(n * m, -1)).reshape(n, m, -1)
-                ST = P.argmax(axis=2) + 1
-                pred[:, done:done + m] = ST
-                if probs is not None:
-                    probs[:, done:done + m] = P
-                ST = ST.tolist()
-            Fl = F.tolist() if F is not None else None
-            for j in range(m):
-                t = ts[j]
+        if dets is not None:
+            # applied[c]: the mode the drive runs in during this block
+            blk = (out["i_abc"], out["speed_rpm"], np.repeat(np.array(applied)[:, None], m, axis=1), out["acc_z_stern"])
+            if done < w0:          # --warmup: only the pipelines run (they settle), nothing is decided
+                F = features_block(dets, *blk, classify=False)[0] if bank is not None else None
+            else:
                 # every strategy: update(t, state, features); the state is the classifier's
                 # (identify/predict), the true look-ahead state (oracle), or unused (1)
-                if ST is not None:
-                    st = [ST[c][j] for c in rng_c]
-                elif true_state is not None:
-                    st = [true_state[c][done + j] for c in rng_c]
-                else:
-                    st = ones
-                modes = [strats[c].update(t, st[c], Fl[c][j] if Fl is not None else None) for c in rng_c]
+                st = [true_state[c][done:done + m] for c in range(n)] if true_state is not None else None
+                F, P, _, block_modes = step_block(dets, out["t_sim"][0].tolist(), *(blk if bank is not None else ()),
+                                                  states=st)
+                if P is not None:  # the classifier's most probable state, recorded from the first sample
+                    pred[:, done:done + m] = P.argmax(axis=2) + 1
+                    if probs is not None:
+                        probs[:, done:done + m] = P
+                modes = [md[-1] for md in block_modes]
+            if irms is not None:
+                irms[:, done:done + m] = F[:, :, k_irms]
         done += m
-        for c in rng_c:   # the decision at the end of this block drives the next block
+        for c in range(n):   # the decision at the end of this block drives the next block
             if modes[c] != applied[c]:
                 plant.set_mode(modes[c], which=c)
                 applied[c] = modes[c]

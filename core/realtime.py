@@ -7,6 +7,7 @@ configs/runtime.toml [realtime].
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 from core import config
 
@@ -16,6 +17,17 @@ def load_average() -> list[float] | None:
         return [round(x, 2) for x in os.getloadavg()]
     except OSError:
         return None
+
+
+def rss_mb(pid="self") -> float | None:
+    """Resident memory of process `pid` (default this one) in MiB, from /proc (None where unknown)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
 
 
 def load_text(load: list[float] | None = None) -> str:

@@ -20,7 +20,7 @@ Rows:
   Classifier[onnx]      pre-bound io_binding ([onnx] extra)
   compiled one          Classifier[compiled].predict_proba_one(list): what the monitor pays
 
---monitor-path instead feeds 5000 encoded samples through `monitor.live.Monitor.process` (decode,
+--monitor-path instead feeds 5000 encoded samples through `monitor.thruster.Monitor.process` (decode,
 pipeline, classifier, strategy, decimated state publishing into a no-op) with the given model, once
 per exact backend, and prints the per-stage cost per sample: the call in its real surroundings.
 
@@ -126,7 +126,7 @@ def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple
 
 def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: int = 1000) -> dict:
     """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying."""
-    from monitor.live import Monitor
+    from monitor.thruster import Monitor
     from core import wire
 
     mon = Monitor(model, "predict", publish_state=lambda b: None, publish_cmd=lambda b: None)

@@ -41,6 +41,10 @@ import struct
 
 from core import config
 
+# every kind a thruster's bad input is counted under (core.wire's, this guard's verdicts, the monitor's own)
+BAD = ("malformed", "nan", "out_of_range", "replayed", "far_jump", "foreign_stream", "missing_input", "truth_bad",
+       "errors", "suspect", "flooded", "wrong_rate")
+
 
 class Verdict:
     __slots__ = ("kind", "why", "gap")

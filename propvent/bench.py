@@ -311,7 +311,7 @@ def input_cost(model, n=3000, record=True) -> dict:
     import random
     import tempfile
 
-    from monitor.live import Monitor
+    from monitor.thruster import Monitor
     from monitor.recording import Recorder
     from propvent.drill.attacks import hostile
     rec = Recorder(Path(tempfile.mkdtemp()) / "cost.rrd", segment_s=60.0) if record else None
@@ -350,7 +350,7 @@ def main(a) -> int:
     counts = [int(k) for k in a.thrusters.split(",")]
     batches = [int(b) for b in a.batch.split(",")] if a.batch else []
     modes = a.receive.split(",")
-    from monitor.live import INBOXES
+    from monitor.inbox import INBOXES
     if any(m not in INBOXES for m in modes):
         raise SystemExit(f"propvent bench: --receive takes {', '.join(INBOXES)} (comma-separated), not {a.receive!r}")
     out = Path(a.out)

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from core import config, net, realtime
-from monitor.live import warmup_note
+from monitor.live_summary import warmup_note
 
 
 def propvent_cmd(*args):
@@ -74,12 +74,12 @@ def check_model(model, strategy: str = "predict", trigger_model=None, duration: 
     """Load the model now (manifest, pipeline settings, the booster), and for the horizon strategy its
     trigger model: ValueError / FileNotFoundError with one line naming the file, before anything is
     started. Returns the model's path and the monitor arguments that name it and the trigger. Neither
-    given: the monitor's model follows the stream (monitor.live.stream_chains, both checked here), no
+    given: the monitor's model follows the stream (monitor.chains.stream_chains, both checked here), no
     arguments; unless the run (`duration` s) is not longer than the MRU model's warm-up (60.5 s: the
     heave estimate's settling), where it would decide nothing: then the drive-only model, and `say` tells why."""
     from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
     if model is None and trigger_model is None:
-        from monitor.live import stream_chains
+        from monitor.chains import stream_chains
         chains = stream_chains(strategy, 1)
         warm = chains["mru"].settings.warmup_seconds
         if duration is None or duration > warm:

@@ -15,21 +15,11 @@ import time
 from pathlib import Path
 
 from core import config, net, wire
+from core.realtime import rss_mb
 from propvent.demo import check_model, propvent_cmd
 from propvent.drill.attacks import FORGED_SEQ, LIES, foreign_motor, forged_commands, hostile, invalid_commands, lie
 from propvent.drill.scoring import score
 from propvent.drill.watch import Watch
-
-
-def _rss_mb(pid) -> float | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
-
 
 
 class Drill:
@@ -160,7 +150,7 @@ class Drill:
 
     def _memory(self):
         for role, p in self.procs.items():
-            m = _rss_mb(self._monitor_pid(0.0) if role == "monitor" else p.pid)
+            m = rss_mb(self._monitor_pid(0.0) if role == "monitor" else p.pid)
             if m is not None:
                 self.memory[role].append((round(time.monotonic() - self.t0, 1), p.pid, round(m, 1)))
 

@@ -1,0 +1,136 @@
+"""How one monitor process receives: the Zenoh inboxes (`CallbackInbox` for receive = "block",
+`ChannelInbox` for "spin", `INBOXES` by name) and what one wake-up brought (`handle_items`): the
+motor messages of all its thrusters checked in arrival order, their samples through the detectors
+as one block per bank and model chain (`features_of`), then the truth messages."""
+from __future__ import annotations
+
+import queue
+import time
+
+import numpy as np
+
+from core import wire
+from monitor.detector import features_block
+
+
+def features_of(mons: list, msgs: list) -> list:
+    """(features, raw RMS, class probabilities) per sample, as lists, for accepted messages of distinct
+    thrusters of one bank: messages of the same length go through the bank as one block (rows: their
+    thrusters) and the classifier as one matrix; a lone one-sample message takes the per-sample path.
+    -> (FS, RMS, PS) per message, in order. A block's time is shared out equally among its messages."""
+    out = [None] * len(msgs)
+    groups: dict = {}
+    for i, (mon, m) in enumerate(zip(mons, msgs)):
+        groups.setdefault((m.n, m.mru is not None, id(mon.bank)), []).append(i)   # one block per bank (chain)
+    for (n, mru, _), idx in groups.items():
+        if n == 1 and len(idx) == 1:
+            out[idx[0]] = mons[idx[0]]._one_sample(msgs[idx[0]])
+            continue
+        X = np.frombuffer(b"".join([msgs[i]._x for i in idx]), "<f8").reshape(len(idx), n, wire.NCOL)   # (g, n, 4)
+        mode = np.array([[1.0 if msgs[i].mode == "adverse" else 0.0] for i in idx]).repeat(n, axis=1)
+        acc = np.array([[r[0] for r in msgs[i].mru] for i in idx]) if mru else None
+        F, P = features_block([mons[i].det for i in idx], X[:, :, :3], X[:, :, 3], mode, acc, extra=("i_rms_raw",))
+        FS, RMS, PS = F[:, :, :-1].tolist(), F[:, :, -1].tolist(), P.tolist()
+        for j, i in enumerate(idx):
+            out[i] = (FS[j], RMS[j], PS[j])
+    return out
+
+
+def handle_items(mons: list, items, failed) -> None:
+    """What one wake-up brought, every thruster's, as (kind 0 motor / 1 truth, thruster, payload):
+    motor messages checked in arrival order and their samples run as one block per pass (a thruster's
+    next message starts the next pass: its filters must see its messages in order), then the truth
+    messages. failed(thrusters, exception) counts and logs what raised; the others go on."""
+    batch: dict = {}        # thruster -> accepted Motor of this pass
+    truths = []
+
+    def flush():
+        ks, msgs = list(batch), list(batch.values())
+        batch.clear()
+        try:
+            results = features_of([mons[k] for k in ks], msgs)
+        except Exception as e:
+            return failed(ks, e)
+        for k, m, r in zip(ks, msgs, results):
+            try:
+                mons[k].decide(m, *r)
+            except Exception as e:
+                failed([k], e)
+    for kind, k, payload in items:
+        if kind != 0:
+            truths.append((k, payload))
+            continue
+        if k in batch:
+            flush()
+        try:
+            m = mons[k].accept(payload)
+        except Exception as e:
+            failed([k], e)
+            continue
+        if m is not None:
+            batch[k] = m
+    if batch:
+        flush()
+    for k, payload in truths:
+        try:
+            mons[k].on_truth(payload)
+        except Exception as e:
+            failed([k], e)
+
+
+class CallbackInbox:
+    """receive = "block": Zenoh callbacks only queue (kind, key, bytes); `get` waits up to `wait` s.
+    routes: (key expression, kind) per subscriber."""
+
+    def __init__(self, session, routes, wait=0.02, admit=None):
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
+        self.wait = wait
+        self.admit = admit          # admit(key, payload, now_ns) -> bool for motor messages (FloodBudget)
+        self.subscribers = [session.declare_subscriber(key, lambda s, kind=kind: self._put(kind, s)) for key, kind in routes]
+
+    def _put(self, kind, s):
+        key, b = str(s.key_expr), s.payload.to_bytes()
+        if kind == 0 and self.admit is not None and not self.admit(key, b, time.monotonic_ns()):
+            return
+        self._q.put((kind, key, b))
+
+    def get(self):
+        try:
+            return self._q.get(timeout=self.wait)
+        except queue.Empty:
+            return None
+
+    def get_nowait(self):
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+
+class ChannelInbox:
+    """receive = "spin": one Zenoh FIFO channel per key, polled round-robin; `get` never sleeps."""
+
+    def __init__(self, session, routes, capacity=65536, wait=None, admit=None):
+        import zenoh
+        self.admit = admit
+        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)) for key, _ in routes]
+        self._polls = [(kind, sub.try_recv) for (_, kind), sub in zip(routes, self.subscribers)]
+        self._next = 0
+
+    def get(self):
+        n = len(self._polls)
+        for j in range(n):
+            kind, try_recv = self._polls[(self._next + j) % n]
+            s = try_recv()
+            if s is not None:
+                self._next = (self._next + j + 1) % n
+                key, b = str(s.key_expr), s.payload.to_bytes()
+                if kind == 0 and self.admit is not None and not self.admit(key, b, time.monotonic_ns()):
+                    return None
+                return kind, key, b
+        return None
+
+    get_nowait = get
+
+
+INBOXES = {"block": CallbackInbox, "spin": ChannelInbox}

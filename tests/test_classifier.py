@@ -287,7 +287,7 @@ def test_bench_block_path_runs(small_model):
     from monitor.bench_classifier import blocks, rows_vs_block
     for K, n, per in ((1, 1, True), (3, 10, False)):
         r = blocks(str(small_model), K, n, 0.0, samples=60, per_sample=per)
-        assert set(r) == {"features", "classifier", "strategy", "total"} and r["total"] > 0
+        assert set(r) == {"features", "classifier", "strategy", "total", "cpu"} and r["total"] > 0 and r["cpu"] > 0
     rows = rows_vs_block(str(small_model), 0.0, blocks=(1, 10), rows_total=50)
     assert [name for name, *_ in rows][0].startswith("predict_proba_one") and len(rows) == 3
 

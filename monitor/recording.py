@@ -49,6 +49,7 @@ from monitor.recording_layout import default_blueprint, entity_path
 
 MODES = ("save", "spawn", "connect")
 TIMELINES = ("seq", "sim_time", "wall_time")
+LAYOUT_FILE = "blueprint.rbl"     # the recording's layout, beside its segments (Recorder._save_layout)
 
 _SCALARS_META = {  # what rr.Scalars.columns() attaches (checked against 0.41 chunks)
     "rerun:kind": "data",
@@ -186,6 +187,7 @@ class Recorder:
             self._seg_name = f"{folder.name}-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}"
             self.rec = None
             self._open_segment()
+            self._save_layout()
         elif mode == "save":
             Path(self.target).parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(self.target, default_blueprint=bp)
@@ -217,6 +219,16 @@ class Recorder:
         self._seg_t0 = time.monotonic()
         if not first:
             self._resend_static()
+
+    def _save_layout(self) -> None:
+        """The blueprint also as `blueprint.rbl` beside the segments, which `propvent review` opens after
+        them: the viewer takes a blueprint file as the recording's active layout, while the one inside the
+        first segment is only its default, and the web viewer sometimes laid out the data before that
+        arrived (its automatic layout, 2 of 4 headless-Chromium runs: tests/test_browser.py)."""
+        if self.segment_s and self._bp is not None:
+            tmp = Path(self.target) / ".blueprint.rbl.tmp"
+            self._bp.save(self._app_id, str(tmp))
+            os.replace(tmp, Path(self.target) / LAYOUT_FILE)
 
     def _resend_static(self) -> None:
         if self._name:
@@ -252,6 +264,7 @@ class Recorder:
         if self.rec is not None and not self.closed:
             self.rec.send_blueprint(blueprint)
             self._bp = blueprint
+            self._save_layout()
 
     def set_property(self, name: str, values: dict) -> None:
         """A recording property (shown by the viewer with the recording; `/__properties/<name>` in the

@@ -9,7 +9,7 @@ import re
 import warnings
 from pathlib import Path
 
-from monitor.recording import TIMELINES, segment_folder
+from monitor.recording import LAYOUT_FILE, TIMELINES, segment_folder
 
 
 def _thruster_of(entity: str) -> str:
@@ -260,6 +260,13 @@ def format_summary(s: dict, max_events: int = 0) -> str:
 
 
 _SEGMENT = re.compile(r"^(?P<run>.+)-(?P<i>\d{5})\.rrd$")
+
+
+def layout_file(path) -> list[Path]:
+    """The recording's blueprint file beside its segments ([] if it has none: an older recording)."""
+    files = recording_files(path)
+    f = files[0].parent / LAYOUT_FILE if files else None
+    return [f] if f is not None and f.is_file() else []
 
 
 def recording_files(path) -> list[Path]:

@@ -15,7 +15,7 @@ import urllib.parse
 from pathlib import Path
 
 from monitor.recording import _has_display, _rerun_cli
-from monitor.recording_read import format_summary, recording_files, summarize_files
+from monitor.recording_read import format_summary, layout_file, recording_files, summarize_files
 
 
 _WEB_URL = re.compile(r"Hosting a web-viewer at (\S+) - connect at (\S+)")
@@ -25,7 +25,7 @@ def serve_web(files, bind: str, web_port: int, grpc_port: int, memory_limit: str
               out=sys.stdout, err=sys.stderr, url_timeout: float = 60.0) -> int:
     """`rerun FILES --serve-web`: Rerun's web viewer over HTTP and its gRPC server, bound to `bind`,
     serving the recordings; prints the URL to open, then runs until SIGINT / SIGTERM."""
-    cmd = _rerun_cli() + [str(f) for f in files] + [
+    cmd = _rerun_cli() + [str(f) for f in files + layout_file(path)] + [
         "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), "--port", str(grpc_port),
         "--server-memory-limit", memory_limit]
     try:
@@ -141,13 +141,14 @@ def cmd_review(args: argparse.Namespace) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     if getattr(args, "web", False):
-        return serve_web(files, args.bind, args.web_port, args.grpc_port, args.server_memory_limit)
+        # the layout file last: the viewer makes it the recording's active blueprint
+        return serve_web(files + layout_file(path), args.bind, args.web_port, args.grpc_port, args.server_memory_limit)
     if not _has_display():
         print(f"propvent review: no display (DISPLAY / WAYLAND_DISPLAY not set), so the native Rerun "
               f"viewer cannot open here.\n  Serve it to a browser: propvent review {path} --web\n"
               f"  or print what it holds: propvent review {path} --summary", file=sys.stderr)
         return 1
-    cmd = _rerun_cli() + [str(f) for f in files]
+    cmd = _rerun_cli() + [str(f) for f in files + layout_file(path)]
     try:
         return subprocess.call(cmd)
     except OSError as e:

@@ -181,3 +181,7 @@ def test_segments_each_verify_and_review_shows_them_all(tmp_path, capsys):
     assert propvent_main(["review", str(files[0]), "--summary"]) == 0
     out = capsys.readouterr().out
     assert f"({len(files)} segments)" in out and f"{len(files)} of {len(files)} segments read" in out
+    # the layout beside the segments, a blueprint file the viewer opens after them (review passes it last)
+    from monitor.recording_read import layout_file
+    assert layout_file(files[0]) == [tmp_path / "seg" / "blueprint.rbl"]
+    assert (tmp_path / "seg" / "blueprint.rbl").read_bytes()[:3] == b"RRF"

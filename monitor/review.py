@@ -25,7 +25,7 @@ def serve_web(files, bind: str, web_port: int, grpc_port: int, memory_limit: str
               out=sys.stdout, err=sys.stderr, url_timeout: float = 60.0) -> int:
     """`rerun FILES --serve-web`: Rerun's web viewer over HTTP and its gRPC server, bound to `bind`,
     serving the recordings; prints the URL to open, then runs until SIGINT / SIGTERM."""
-    cmd = _rerun_cli() + [str(f) for f in files + layout_file(path)] + [
+    cmd = _rerun_cli() + [str(f) for f in files] + [
         "--serve-web", "--bind", bind, "--web-viewer-port", str(web_port), "--port", str(grpc_port),
         "--server-memory-limit", memory_limit]
     try:

@@ -185,3 +185,32 @@ def test_segments_each_verify_and_review_shows_them_all(tmp_path, capsys):
     from monitor.recording_read import layout_file
     assert layout_file(files[0]) == [tmp_path / "seg" / "blueprint.rbl"]
     assert (tmp_path / "seg" / "blueprint.rbl").read_bytes()[:3] == b"RRF"
+
+
+def test_review_web_serves_the_segments_and_their_layout(tmp_path):
+    """`propvent review DIR --web` as a real process: Rerun's web viewer serves the recording's segments
+    and its blueprint.rbl (started, its URL printed, stopped by SIGINT with exit 0). The browser side is
+    tests/test_browser.py (`make browser-test`)."""
+    import signal
+    import time as _time
+    from conftest import ROOT, propvent_cmd
+    from core import net
+    rec = Recorder(tmp_path / "web.rrd", flush_every=10, segment_s=5.0)
+    rec.log_rows(np.arange(10), np.arange(10) * 1e-3, {"signals/i_a": np.ones(10)})
+    rec.close()
+    assert (tmp_path / "web" / "blueprint.rbl").is_file()
+    proc = subprocess.Popen(propvent_cmd("review", str(tmp_path / "web"), "--web", "--web-port", str(net.free_port()),
+                                         "--grpc-port", str(net.free_port())),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        lines, end = [""], _time.monotonic() + 60
+        while _time.monotonic() < end and "open http" not in lines[-1]:
+            lines.append(proc.stdout.readline())
+            if not lines[-1] and proc.poll() is not None:
+                break
+        assert "open http" in lines[-1], proc.stderr.read() if proc.poll() is not None else lines
+        assert any("serving 2 file(s)" in ln for ln in lines), lines     # one segment and the layout
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err

@@ -292,7 +292,8 @@ def viewer(web_url, demo_recording, tmp_path_factory):
                 # as a user would: open the selection panel (a click on its toggle, found in the tree), where
                 # the viewer shows the recording's size and properties; wait there until it holds every row
                 # (a timeline's range is complete long before the chunks in between have arrived)
-                click(page, tree, "Selection panel toggle")
+                if "Selection panel" not in panes(tree):   # the recording's layout may show it already
+                    click(page, tree, "Selection panel toggle")
                 rows = None
                 while time.monotonic() - t0 < TIMEOUT:
                     selected = v.tree()

@@ -12,6 +12,29 @@ from pathlib import Path
 from core import config
 
 
+def die_with_parent() -> None:
+    """Ask the kernel to SIGKILL this (forked) process when the thread that forked it ends
+    (PR_SET_PDEATHSIG, Linux): a helper process never outlives what it serves. Not Linux: nothing."""
+    import ctypes
+    import signal
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)     # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def process_stopped(pid: int) -> bool:
+    """True when process `pid` is stopped (SIGSTOP, a debugger: state T or t in /proc/<pid>/stat) or gone."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            state = f.read().rsplit(b")", 1)[1].split()[0]
+    except FileNotFoundError:
+        return os.path.isdir("/proc")    # /proc without that pid: gone; no /proc (not Linux): cannot tell
+    except (OSError, IndexError):
+        return False
+    return state in (b"T", b"t", b"Z", b"X")
+
+
 def load_average() -> list[float] | None:
     try:
         return [round(x, 2) for x in os.getloadavg()]

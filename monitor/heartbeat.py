@@ -1,35 +1,66 @@
-"""The monitor's heartbeat thread (`Heartbeat`): it beats only while the processing loop proves it is alive."""
+"""The monitor's heartbeat: sent at `heartbeat_rate` only while the processing loop proves it is alive.
+
+The loop calls `loop_alive()` every time round (at least every 20 ms when idle) and `allow(k, ok)`
+for each thruster (no heartbeat for a contested or blind stream, so its drive falls back); a beat is
+sent only while the last `loop_alive()` is younger than `[monitor] loop_stall`. A hung loop stops the
+heartbeat after loop_stall; a killed or frozen monitor stops it at once.
+
+Two senders with that one rule:
+- `HeartbeatProcess` (the monitor connects to a router, as deployed): a small forked process with a
+  Zenoh session of its own (the monitor's credentials), reading the loop's mark from shared memory.
+  It needs no interpreter lock of the monitor's: on a loaded host (two busy loops, 2 cores) the
+  thread below waited behind a processing thread that the scheduler had descheduled while it held
+  the lock, and heartbeats of the last thrusters served came >150 ms apart (issue 20 item 4: 6
+  spurious fail-safes in 10 minutes). It dies with the monitor (PR_SET_PDEATHSIG), beats no more
+  while the monitor is stopped (SIGSTOP: /proc), and ends when the monitor closes its pipe.
+- `Heartbeat`, a thread (the monitor listens as a peer and the plant connects to it: a second
+  session would need a router to reach the plant).
+"""
 from __future__ import annotations
 
 import logging
+import mmap
+import os
+import signal
+import struct
 import threading
 import time
 
-from core import wire
+from core import net, wire
+from core.realtime import die_with_parent, process_stopped
 
 log = logging.getLogger("propvent.monitor")
 
+_LOOP, _WITHHELD, _FLAGS = 0, 8, 16          # shared memory: loop mark (ns), beats withheld, one byte per thruster
+
 
 class Heartbeat:
-    """The monitor's heartbeat, sent from its own thread at `heartbeat_rate` while the processing loop
-    proves it is alive: the loop calls `loop_alive()` every time round (at least every 20 ms when idle),
-    and the thread sends only while the last of those is younger than `[monitor] loop_stall`. A busy
-    host that delays one pass of the loop no longer silences the heartbeat (issue 20 item 4: 92 spurious
-    fail-safes in 120 s with the heartbeat sent from the loop itself, two busy loops beside it); a hung
-    loop still stops it (after loop_stall), and a killed or frozen process stops it at once. Per
-    thruster, `allowed(k)` (the stream is neither contested nor blind) is asked at each beat."""
+    """The heartbeat from a thread of the monitor's own process (see the module's text)."""
 
-    def __init__(self, sid: int, period_s: float, loop_stall_s: float, pubs: list, allowed):
+    def __init__(self, sid: int, period_s: float, loop_stall_s: float, session):
         self.sid, self.period, self.stall_ns = sid, float(period_s), int(float(loop_stall_s) * 1e9)
-        self.pubs, self.allowed = pubs, allowed
+        self.session = session
+        self.pubs: list = []
+        self.ok: list[bool] = []
         self.loop_ns = time.monotonic_ns()
         self.seq = 0
         self.withheld = 0          # beats not sent because the loop had stalled
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
 
+    def add(self, key: str) -> None:
+        """One more thruster's heartbeat key (row k = the order of the calls); allowed until told otherwise."""
+        self.pubs.append(net.publisher(self.session, key, "heartbeat"))
+        self.ok.append(True)
+
+    def allow(self, k: int, ok: bool) -> None:
+        self.ok[k] = bool(ok)
+
     def loop_alive(self) -> None:
         self.loop_ns = time.monotonic_ns()
+
+    def alive(self) -> bool:
+        return True
 
     def start(self) -> "Heartbeat":
         self._thread.start()
@@ -41,14 +72,13 @@ class Heartbeat:
             self._thread.join(timeout=1.0)
 
     def beat(self) -> None:
-        ns = time.monotonic_ns()
-        if ns - self.loop_ns > self.stall_ns:
+        if time.monotonic_ns() - self.loop_ns > self.stall_ns:
             self.withheld += 1
             return
         self.seq += 1
         hb = wire.heartbeat(self.sid, self.seq)
-        for k, p in enumerate(list(self.pubs)):
-            if self.allowed(k, ns):
+        for p, ok in zip(list(self.pubs), list(self.ok)):
+            if ok:
                 p.put(hb)
 
     def _run(self) -> None:
@@ -62,3 +92,120 @@ class Heartbeat:
             next_t = max(next_t + self.period, time.monotonic() - self.period)
             self._stop.wait(max(0.0, next_t - time.monotonic()))
 
+
+class HeartbeatProcess:
+    """The heartbeat from a forked process of its own (see the module's text). Create it before the
+    monitor opens its Zenoh session (a process forked after that would inherit a runtime without its
+    threads); `start()` forks it."""
+
+    def __init__(self, sid: int, period_s: float, loop_stall_s: float, capacity: int,
+                 zenoh_config=None, connect=None, retry_s: float = 30.0):
+        self.sid, self.period, self.stall_ns = sid, float(period_s), int(float(loop_stall_s) * 1e9)
+        self.capacity = int(capacity)
+        self.zenoh_config, self.connect, self.retry_s = zenoh_config, connect, float(retry_s)
+        self.shm = mmap.mmap(-1, _FLAGS + self.capacity)
+        self.n = 0
+        self.pid = 0
+        self._w = -1
+        struct.pack_into("q", self.shm, _LOOP, 0)     # no beat before the loop's first pass
+
+    # --- the monitor's side ---------------------------------------------------------------------------
+    def start(self) -> "HeartbeatProcess":
+        r, w = os.pipe()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:
+            code = 1
+            try:
+                os.close(w)
+                code = self._serve(r, parent)
+            except BaseException:                      # noqa: BLE001 - logged; the monitor notices and stops
+                log.exception("heartbeat sender failed")
+            finally:
+                os._exit(code)
+        os.close(r)
+        self.pid, self._w = pid, w
+        return self
+
+    def add(self, key: str) -> None:
+        if self.n >= self.capacity:
+            raise ValueError(f"heartbeat sender: at most {self.capacity} thrusters")
+        self.shm[_FLAGS + self.n] = 1
+        self.n += 1
+        os.write(self._w, key.encode() + b"\n")
+
+    def allow(self, k: int, ok: bool) -> None:
+        self.shm[_FLAGS + k] = 1 if ok else 0
+
+    def loop_alive(self) -> None:
+        struct.pack_into("q", self.shm, _LOOP, time.monotonic_ns())
+
+    @property
+    def withheld(self) -> int:
+        return struct.unpack_from("q", self.shm, _WITHHELD)[0]
+
+    def alive(self) -> bool:
+        """False once the sender has exited (the monitor then stops: its drives would fall back anyway)."""
+        if not self.pid:
+            return False
+        try:
+            return os.waitpid(self.pid, os.WNOHANG) == (0, 0)
+        except ChildProcessError:
+            return False
+
+    def stop(self) -> None:
+        if self._w >= 0:
+            os.close(self._w)          # EOF: the sender closes its session and exits
+            self._w = -1
+        if self.pid:
+            end = time.monotonic() + 2.0
+            while time.monotonic() < end and self.alive():
+                time.sleep(0.01)
+            if self.alive():
+                os.kill(self.pid, signal.SIGKILL)
+                os.waitpid(self.pid, 0)
+            self.pid = 0
+
+    # --- the sender's side ----------------------------------------------------------------------------
+    def _serve(self, r: int, parent: int) -> int:
+        die_with_parent()
+        signal.signal(signal.SIGINT, signal.SIG_IGN)     # the monitor ends it (a shell's ^C reaches both)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        if os.getppid() != parent:
+            return 1
+        os.set_blocking(r, False)
+        try:                # the monitor's own session says what it waits for, and why it failed
+            session = net.open_session(self.zenoh_config, None, self.connect, retry_s=self.retry_s, say=lambda _: None)
+        except ConnectionError:
+            return 1
+        pubs, buf, seq, withheld = [], b"", 0, 0
+        try:
+            next_t = time.monotonic()
+            while True:
+                try:
+                    data = os.read(r, 65536)
+                    if not data:
+                        return 0                         # the monitor closed the pipe: stopped
+                    buf += data
+                    *keys, buf = buf.split(b"\n")
+                    pubs += [net.publisher(session, k.decode(), "heartbeat") for k in keys]
+                except BlockingIOError:
+                    pass
+                if os.getppid() != parent:
+                    return 1
+                ns, mark = time.monotonic_ns(), struct.unpack_from("q", self.shm, _LOOP)[0]
+                if mark == 0:
+                    pass                                 # the loop has not started yet
+                elif ns - mark > self.stall_ns or process_stopped(parent):
+                    withheld += 1
+                    struct.pack_into("q", self.shm, _WITHHELD, withheld)
+                else:
+                    seq += 1
+                    hb = wire.heartbeat(self.sid, seq)
+                    for k, p in enumerate(pubs):
+                        if self.shm[_FLAGS + k]:
+                            p.put(hb)
+                next_t = max(next_t + self.period, time.monotonic() - self.period)
+                time.sleep(max(0.0, next_t - time.monotonic()))
+        finally:
+            session.close()

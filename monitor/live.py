@@ -33,7 +33,7 @@ from core import config, net, wire
 from core.realtime import rss_mb
 from core.series import Histogram
 from monitor.chains import Prepared, chain_text
-from monitor.heartbeat import Heartbeat
+from monitor.heartbeat import Heartbeat, HeartbeatProcess
 from monitor.inbox import INBOXES, handle_items
 from monitor.live_summary import human_summary, make_recorder, recording_properties, status_line, summaries_of
 from monitor.stream_guard import BAD, FloodBudget  # noqa: F401 - BAD and ring_write: imported from here by tests
@@ -62,12 +62,23 @@ def run(a, prep: Prepared | None = None) -> dict:
     auto, chains, main_chain = prep.auto, prep.chains, prep.main
     settings, model_path = main_chain.settings, main_chain.model_path
     classifier, trigger, bank = main_chain.classifier, main_chain.trigger, main_chain.bank
-    session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
     sid = wire.new_id()
+    hb_period = 1.0 / float(wd["heartbeat_rate"])
+    # through a router (as deployed): the heartbeat from a process of its own, forked before this one's
+    # session exists; listening as a peer: from a thread (monitor/heartbeat.py says why)
+    heartbeat = (HeartbeatProcess(sid, hb_period, float(mcfg["loop_stall"]), capacity, a.zenoh_config, a.connect,
+                                  retry_s=rt["zenoh"]["connect_retry"]).start() if a.connect and not a.listen else None)
+    try:
+        session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
+    except BaseException:
+        if heartbeat is not None:
+            heartbeat.stop()
+        raise
+    heartbeat = heartbeat or Heartbeat(sid, hb_period, float(mcfg["loop_stall"]), session)
     log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
     mons: list[Monitor] = []
     index: dict = {}             # motor / truth key -> (kind, thruster)
-    hb_pubs, tokens = [], []
+    tokens = []
     props = dict(getattr(a, "recording_property", None) or [])
     served = [f"{match} (discovered)"] if match else names     # what the recording says this process serves
     rec_name = " ".join([f"{a.vessel} {','.join(served)}:"] + [f"{k}={v}" for k, v in props.items()] + [a.strategy])
@@ -96,7 +107,7 @@ def run(a, prep: Prepared | None = None) -> dict:
         mons.append(mon)
         if match:
             names.append(name)
-        hb_pubs.append(net.publisher(session, keys["heartbeat"], "heartbeat"))
+        heartbeat.add(keys["heartbeat"])
         tokens.append(session.liveliness().declare_token(f"{keys['alive']}/monitor/{sid}"))   # the drive knows its monitor
         index[keys["motor"]], index[keys["truth"]] = (0, k), (1, k)
         if match:
@@ -126,9 +137,9 @@ def run(a, prep: Prepared | None = None) -> dict:
         for n in list(names):
             add_thruster(n)
     except BaseException:
+        heartbeat.stop()
         session.close()
         raise
-    hb_period = 1.0 / float(wd["heartbeat_rate"])
     inbox = INBOXES[a.receive](session, [(wire.key(a.prefix, a.vessel, chunk, t), kind)
                                          for kind, t in ((0, "motor"), (1, "truth"))], wait=min(0.02, hb_period / 2),
                                 admit=flood.admit)
@@ -156,9 +167,9 @@ def run(a, prep: Prepared | None = None) -> dict:
     cpu0 = time.process_time()
     last_data = None
     next_sec = time.monotonic()
-    # contested or blind: no heartbeat for that thruster, so the drive falls back
-    heartbeat = Heartbeat(sid, hb_period, float(mcfg["loop_stall"]), hb_pubs,
-                          lambda k, ns: not (mons[k].guard.contested(ns) or mons[k].guard.blind(ns))).start()
+    if isinstance(heartbeat, Heartbeat):
+        heartbeat.start()
+    next_allow = 0.0
     status_every = float(mcfg["status_every"])
     next_status, status_t, status_n = t_start + status_every, t_start, 0
 
@@ -240,9 +251,17 @@ def run(a, prep: Prepared | None = None) -> dict:
                     mons[index[key][1]].end_stream("plant liveliness token gone")
                 if key in index:
                     mons[index[key][1]].guard.plant_token(came, time.monotonic_ns(), psid)
-            heartbeat.loop_alive()   # the heartbeat thread sends while this loop keeps coming round
+            heartbeat.loop_alive()   # the heartbeat is sent while this loop keeps coming round
+            if now >= next_allow:    # contested or blind: no heartbeat for that thruster, so its drive falls back
+                next_allow = now + hb_period / 2
+                ns = time.monotonic_ns()
+                for k, m in enumerate(mons):
+                    heartbeat.allow(k, not (m.guard.contested(ns) or m.guard.blind(ns)))
             if now >= next_sec:
                 next_sec = now + 1.0
+                if not heartbeat.alive():
+                    raise RuntimeError("the heartbeat sender has exited: stopping, so that the drive falls back "
+                                       "and a supervisor (--supervise) starts a whole new incarnation")
                 ns = time.monotonic_ns()
                 for m in mons:
                     m.tick(ns)

@@ -20,23 +20,15 @@ pool), so every thruster's Monitor takes the prepared (booster, manifest, path);
 What it does not cover: the supervisor itself killed (the service manager's restart, a cold start)."""
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import signal
 import sys
 import time
 
+from core.realtime import die_with_parent
+
 log = logging.getLogger("propvent.monitor")
-
-PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-    except (OSError, AttributeError):   # not Linux: the child may outlive a killed supervisor
-        pass
 
 
 def supervise(work, crash_window: float = 2.0, max_backoff: float = 5.0) -> int:
@@ -67,7 +59,7 @@ def supervise(work, crash_window: float = 2.0, max_backoff: float = 5.0) -> int:
             try:
                 for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
                     signal.signal(sig, signal.SIG_DFL)
-                _die_with_parent()
+                die_with_parent()
                 if os.getppid() != parent:               # the supervisor died before the line above
                     os._exit(1)
                 code = int(work() or 0)

@@ -38,6 +38,7 @@ import signal
 import time
 
 import numpy as np
+import zenoh
 
 from core.constants import MODES, PARTIAL
 from core.series import Histogram
@@ -95,12 +96,17 @@ class RealtimePlant:
         self.last_applied = [(-1, -1)] * self.k          # (sample_seq, seq) of the last applied command
         # callbacks only queue bytes (bounded: a flood drops the oldest, the real monitor re-sends)
         self.cmd_q = [collections.deque(maxlen=self.max_inbox) for _ in self.keys]
-        self.hb_in = [collections.deque(maxlen=64) for _ in range(self.k)]      # (heartbeat payload, arrival)
         self.token_in = [collections.deque(maxlen=1000) for _ in range(self.k)]  # (token key, alive, arrival)
         self.subs = []
+        # heartbeats wait in Zenoh's own ring (the newest 64), not in a Python callback: a callback needs the
+        # interpreter lock, and on a loaded host the loop holding it was descheduled long enough (>100 ms) to
+        # hold a heartbeat back past heartbeat_timeout (issue 20 item 4: 6 spurious fail-safes in 10 min,
+        # mostly the last thrusters served). The loop drains the ring each pass: what arrived is there.
+        self.hb_in = []
         for j, k in enumerate(self.keys):
             self.subs.append(self.session.declare_subscriber(k["cmd"], lambda s, q=self.cmd_q[j]: q.append(s.payload.to_bytes())))
-            self.subs.append(self.session.declare_subscriber(k["heartbeat"], lambda s, j=j: self._on_heartbeat(j, s)))
+            self.hb_in.append(self.session.declare_subscriber(k["heartbeat"], zenoh.handlers.RingChannel(64)))
+            self.subs.append(self.hb_in[-1])
             self.subs.append(self.session.liveliness().declare_subscriber(k["alive"] + "/monitor/*",
                                                                           lambda s, j=j: self._on_token(j, s), history=True))
         # .../alive/plant/<stream id>: a monitor adopts a new stream id only once its token shows it (issue 20)
@@ -136,11 +142,7 @@ class RealtimePlant:
         self._stop = True
 
     # --- callbacks: record only ---------------------------------------------------------------
-    def _on_heartbeat(self, k, s):
-        self.hb_in[k].append((s.payload.to_bytes(), time.monotonic_ns()))
-
     def _on_token(self, k, s):
-        import zenoh
         self.token_in[k].append((str(s.key_expr), s.kind == zenoh.SampleKind.PUT, time.monotonic_ns()))
 
     # --- watchdog --------------------------------------------------------------------------------
@@ -151,8 +153,8 @@ class RealtimePlant:
             tq, hq = self.token_in[k], self.hb_in[k]
             while tq:
                 w.token(*tq.popleft())
-            while hq:
-                payload, t = hq.popleft()
+            while (s := hq.try_recv()) is not None:   # arrived by now (stamped with the pass's time)
+                payload, t = s.payload.to_bytes(), now
                 try:
                     m = wire.decode_heartbeat(payload)
                 except wire.WireError as e:

@@ -76,3 +76,42 @@ def test_a_killed_incarnation_is_forked_again_and_dies_with_its_supervisor(small
         sub.undeclare()
         client.close()
         router.close()
+
+
+def test_the_heartbeat_sender_process_stops_with_a_frozen_or_killed_monitor(small_model, endpoint):
+    """Through a router the heartbeat comes from the monitor's own sender process (monitor/heartbeat.py):
+    it beats while the monitor runs, not while the monitor is stopped (SIGSTOP), again after SIGCONT,
+    and dies with a monitor killed -9."""
+    router = net.open_session(conf=net.router_config(endpoint, None, "propvent"))
+    client = net.open_session(connect=endpoint)
+    beats: list = []
+    sub = client.declare_subscriber(wire.key("propvent", "fantasy", "pod1", "heartbeat"),
+                                    lambda s: beats.append(time.monotonic()))
+    mon = subprocess.Popen(propvent_cmd("monitor", "--model", str(small_model), "--strategy", "identify",
+                                        "--connect", endpoint),
+                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        assert _wait(lambda: beats, 90), "no heartbeat from the monitor"
+        sender = _children(mon.pid)
+        assert len(sender) == 1, sender
+        os.kill(mon.pid, signal.SIGSTOP)
+        t_stop = time.monotonic()
+        time.sleep(1.5)
+        assert not [t for t in beats if t > t_stop + 0.5], "heartbeats went on while the monitor was stopped"
+        os.kill(mon.pid, signal.SIGCONT)
+        t_cont = time.monotonic()
+        assert _wait(lambda: [t for t in beats if t > t_cont], 10), "no heartbeat after SIGCONT"
+        mon.kill()
+        mon.wait(timeout=10)
+        assert _wait(lambda: not Path(f"/proc/{sender[0]}").exists() or
+                     Path(f"/proc/{sender[0]}/stat").read_text().split()[2] == "Z", 10), "orphaned heartbeat sender"
+        t_kill = time.monotonic()
+        time.sleep(0.5)
+        assert not [t for t in beats if t > t_kill + 0.2]
+    finally:
+        if mon.poll() is None:
+            os.kill(mon.pid, signal.SIGCONT)
+            mon.kill()
+        sub.undeclare()
+        client.close()
+        router.close()

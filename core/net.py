@@ -227,10 +227,15 @@ def open_session(config_file=None, listen=None, connect=None, mode=None, retry_s
 def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
     """kind "data" (samples, truth): default priority, blocking congestion control (no silent drops
     after a VM stall, docs/sources.md 2); "control" (commands): real-time priority, blocking, express (sent
-    at once, not batched); "heartbeat": real-time priority, express, dropped where a link is congested: a
+    at once, not batched); "heartbeat": real-time priority, dropped where a link is congested: a
     heartbeat is worth nothing late and the next one follows in 40 ms, while a blocking one waited in the
     router behind a subscriber that stopped reading (up to [zenoh] router_block_close) and the plant fell
-    back (the drill's slow-subscriber fail-safes, issue 20 item 4); "telemetry" (the monitor's state): dropped when the link is
+    back (the drill's slow-subscriber fail-safes, issue 20 item 4). Batched, not express: an express
+    message takes a whole batch, a link's queue holds 2 batches per priority and a message that waits
+    1 ms for room is dropped (Zenoh 1.10 defaults, transport/link/tx/queue), so of the K heartbeats of
+    one beat the 3rd and later were lost whenever the sending thread was not scheduled within 1 ms: on
+    a loaded host 16 % of pod3's and pod4's heartbeats, 21 gaps over 150 ms a minute each, against 0
+    lost batched (`python -m propvent.bench_heartbeat`, docs/results.md "The loaded host"); "telemetry" (the monitor's state): dropped when the link is
     congested, so a subscriber that stops reading can never stall the monitor's loop and silence its
     heartbeat (measured: a state subscriber paused ~1 s by its own garbage collector blocked the
     monitor's puts that long and the plant fell back)."""
@@ -238,9 +243,9 @@ def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
     if kind == "control":
         return session.declare_publisher(key_expr, encoding=enc, priority=zenoh.Priority.REAL_TIME,
                                          congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    if kind == "heartbeat":
+    if kind == "heartbeat":      # batched, not express: see the docstring
         return session.declare_publisher(key_expr, encoding=enc, priority=zenoh.Priority.REAL_TIME,
-                                         congestion_control=zenoh.CongestionControl.DROP, express=True)
+                                         congestion_control=zenoh.CongestionControl.DROP)
     if kind == "telemetry":
         return session.declare_publisher(key_expr, encoding=enc, congestion_control=zenoh.CongestionControl.DROP)
     if kind != "data":

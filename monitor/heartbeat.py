@@ -8,11 +8,12 @@ heartbeat after loop_stall; a killed or frozen monitor stops it at once.
 Two senders with that one rule:
 - `HeartbeatProcess` (the monitor connects to a router, as deployed): a small forked process with a
   Zenoh session of its own (the monitor's credentials), reading the loop's mark from shared memory.
-  It needs no interpreter lock of the monitor's: on a loaded host (two busy loops, 2 cores) the
-  thread below waited behind a processing thread that the scheduler had descheduled while it held
-  the lock, and heartbeats of the last thrusters served came >150 ms apart (issue 20 item 4: 6
-  spurious fail-safes in 10 minutes). It dies with the monitor (PR_SET_PDEATHSIG), beats no more
-  while the monitor is stopped (SIGSTOP: /proc), and ends when the monitor closes its pipe.
+  It needs no interpreter lock of the monitor's, so a processing thread that the scheduler
+  deschedules while it holds the lock cannot delay a beat (issue 20 item 4, the loaded host; the
+  heartbeats lost there were Zenoh's, core/net.py `publisher` says how, and
+  `python -m propvent.bench_heartbeat` measures both). It dies with the monitor
+  (PR_SET_PDEATHSIG), beats no more while the monitor is stopped (SIGSTOP: /proc), and ends when
+  the monitor closes its pipe.
 - `Heartbeat`, a thread (the monitor listens as a peer and the plant connects to it: a second
   session would need a router to reach the plant).
 """

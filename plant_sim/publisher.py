@@ -98,10 +98,9 @@ class RealtimePlant:
         self.cmd_q = [collections.deque(maxlen=self.max_inbox) for _ in self.keys]
         self.token_in = [collections.deque(maxlen=1000) for _ in range(self.k)]  # (token key, alive, arrival)
         self.subs = []
-        # heartbeats wait in Zenoh's own ring (the newest 64), not in a Python callback: a callback needs the
-        # interpreter lock, and on a loaded host the loop holding it was descheduled long enough (>100 ms) to
-        # hold a heartbeat back past heartbeat_timeout (issue 20 item 4: 6 spurious fail-safes in 10 min,
-        # mostly the last thrusters served). The loop drains the ring each pass: what arrived is there.
+        # heartbeats wait in Zenoh's own ring (the newest 64), not in a Python callback, which would need the
+        # interpreter lock this loop holds (and a loaded host may deschedule it holding it): the loop drains
+        # the ring each pass, and what has arrived is there (issue 20 item 4)
         self.hb_in = []
         for j, k in enumerate(self.keys):
             self.subs.append(self.session.declare_subscriber(k["cmd"], lambda s, q=self.cmd_q[j]: q.append(s.payload.to_bytes())))

@@ -1,0 +1,140 @@
+"""`python -m propvent.bench_heartbeat`: how many heartbeats a loaded host loses, per way of sending them.
+
+Issue 20 item 4 (spurious fail-safes under two busy loops) as a measurement: a router, a receiver
+and `--load` busy loops on this machine; a sender beats K thruster keys at `[watchdog] heartbeat_rate`
+for `--duration` s, once per variant:
+
+- express-thread: express heartbeats (the kind before this fix) from a thread, beside a main thread
+  that keeps the interpreter lock busy the way the monitor's loop does;
+- batched-thread: the product's heartbeat kind (core.net.publisher "heartbeat") from that thread;
+- batched-process: the product's kind from a process that does nothing else (monitor/heartbeat.py's
+  HeartbeatProcess).
+
+Prints, per variant and key, heartbeats received of sent and gaps longer than `heartbeat_timeout`
+(the drive's fallback), and the longest gap; --json FILE writes them. Timing on a shared machine is
+noisy: compare the variants of one run, not runs of different days."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from core import config, net
+
+VARIANTS = ("express-thread", "batched-thread", "batched-process")
+
+
+def _send(ep: str, variant: str, k: int, period: float, duration: float) -> None:
+    s = net.open_session(connect=ep)
+    keys = [f"hb/pod{j + 1}" for j in range(k)]
+    if variant.startswith("express"):
+        pubs = [s.declare_publisher(key, priority=zenoh.Priority.REAL_TIME,
+                                    congestion_control=zenoh.CongestionControl.DROP, express=True) for key in keys]
+    else:
+        pubs = [net.publisher(s, key, "heartbeat") for key in keys]
+    stop = threading.Event()
+
+    def beat():
+        t, seq = time.monotonic(), 0
+        while not stop.is_set():
+            seq += 1
+            for p in pubs:
+                p.put(str(seq))
+            t += period
+            stop.wait(max(0.0, t - time.monotonic()))
+
+    if variant.endswith("thread"):
+        th = threading.Thread(target=beat, daemon=True)
+        th.start()
+        end, x = time.monotonic() + duration, np.zeros(400)
+        while time.monotonic() < end:         # the monitor's loop: short numpy calls and Python between them
+            for _ in range(200):
+                x = np.sin(x) + 1.0
+        stop.set()
+        th.join()
+    else:
+        threading.Timer(duration, stop.set).start()
+        beat()
+    s.close()
+
+
+def _receive(ep: str, seconds: float, timeout: float) -> dict:
+    s = net.open_session(connect=ep)
+    last, n, gaps, longest = {}, {}, {}, {}
+
+    def cb(x):
+        key, t = str(x.key_expr), time.monotonic()
+        if key in last:
+            g = t - last[key]
+            longest[key] = max(longest.get(key, 0.0), g)
+            gaps[key] = gaps.get(key, 0) + (g > timeout)
+        last[key], n[key] = t, n.get(key, 0) + 1
+    sub = s.declare_subscriber("hb/*", cb)
+    time.sleep(seconds)
+    sub.undeclare()
+    s.close()
+    return {key: {"received": n[key], "gaps_over_timeout": gaps.get(key, 0),
+                  "longest_gap_ms": round(1e3 * longest.get(key, 0.0), 1)} for key in sorted(n)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m propvent.bench_heartbeat", description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=60.0, help="s per variant (default 60)")
+    ap.add_argument("--load", type=int, default=2, help="busy loops beside (default 2)")
+    ap.add_argument("--thrusters", type=int, default=4, help="heartbeat keys (default 4)")
+    ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument("--role", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--ep", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--variant", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    wd = config.load("runtime.toml")["watchdog"]
+    period, timeout = 1.0 / float(wd["heartbeat_rate"]), float(wd["heartbeat_timeout"])
+    me = [sys.executable, "-m", "propvent.bench_heartbeat"]
+    if a.role == "router":
+        r = net.open_session(conf=net.router_config(a.ep, None, "hb"))
+        time.sleep(a.duration)
+        r.close()
+        return 0
+    if a.role == "send":
+        _send(a.ep, a.variant, a.thrusters, period, a.duration)
+        return 0
+    ep = net.check_loopback(f"tcp/127.0.0.1:{net.free_port()}")
+    total = len(VARIANTS) * (a.duration + 4) + 10
+    procs = [subprocess.Popen(me + ["--role", "router", "--ep", ep, "--duration", str(total)])]
+    results = {"command": " ".join(["python -m propvent.bench_heartbeat"] + (argv if argv is not None else sys.argv[1:])),
+               "load_average_before": list(os.getloadavg()), "variants": {}}
+    try:
+        time.sleep(1.5)
+        procs += [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.load)]
+        for v in VARIANTS:
+            out: dict = {}
+            rx = threading.Thread(target=lambda: out.update(_receive(ep, a.duration + 2.5, timeout)))
+            rx.start()
+            time.sleep(1.0)
+            subprocess.run(me + ["--role", "send", "--ep", ep, "--variant", v, "--thrusters", str(a.thrusters),
+                                 "--duration", str(a.duration)], check=True)
+            rx.join()
+            sent = int(a.duration / period)
+            results["variants"][v] = {"sent_per_key": sent, "keys": out}
+            print(f"{v:16s} " + "  ".join(f"{key.split('/')[-1]} {r['received']}/{sent} "
+                                          f"gaps>{timeout * 1e3:.0f}ms {r['gaps_over_timeout']} "
+                                          f"max {r['longest_gap_ms']:.0f} ms" for key, r in out.items()), flush=True)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(results, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

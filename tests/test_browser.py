@@ -234,15 +234,21 @@ def click(page, tree: list[dict], label: str) -> None:
     page.mouse.click((x0 + x1) / 2, (y0 + y1) / 2)
 
 
+def text_of(node: dict) -> str | None:
+    """A node's text: in the viewer's AccessKit tree (rerun 0.41) a label's text is its `value`, a button's its `label`."""
+    return node["label"] or node["value"]
+
+
 def labelled_value(tree: list[dict], name: str) -> int | None:
-    """The number on the row the selection panel labels `name` (e.g. `Rows  380 150`), or None."""
-    heads = [n["bounds"] for n in tree if n["role"] == "label" and n["label"] == name and n["bounds"]]
+    """The number on the row the selection panel labels `name` (e.g. `Rows  380 150`), or None: the
+    nearest label right of the one reading `name`, on its line."""
+    heads = [n["bounds"] for n in tree if n["role"] == "label" and text_of(n) == name and n["bounds"]]
     if not heads:
         return None
     y = (heads[0][1] + heads[0][3]) / 2
-    values = [n for n in tree if n["role"] == "label" and n["bounds"] and n["bounds"][0] > heads[0][2]
-              and n["bounds"][1] <= y <= n["bounds"][3]]
-    digits = "".join(ch for ch in (values[0]["label"] or values[0]["value"] or "") if ch.isdigit()) if values else ""
+    values = sorted((n for n in tree if n["role"] == "label" and n["bounds"] and n["bounds"][0] > heads[0][2]
+                     and n["bounds"][1] <= y <= n["bounds"][3]), key=lambda n: n["bounds"][0])
+    digits = "".join(ch for ch in (text_of(values[0]) or "") if ch.isdigit()) if values else ""
     return int(digits) if digits else None
 
 
@@ -302,8 +308,12 @@ def viewer(web_url, demo_recording, tmp_path_factory):
                         break
                     time.sleep(5)
                 else:
+                    open_ = "Selection panel" in panes(selected)
+                    shown = sorted({text_of(n) for n in selected if n["role"] == "label" and text_of(n)
+                                    and open_ and n["bounds"] and n["bounds"][0] >= panes(selected)["Selection panel"][0]})
                     pytest.fail(f"after {TIMEOUT:.0f} s the viewer holds {rows} of the recording's "
-                                f"{summary['total_rows']} rows; page errors {errors}")
+                                f"{summary['total_rows']} rows (selection panel {'open, showing ' + str(shown[:40]) if open_ else 'closed'}); "
+                                f"page errors {errors}")
                 loaded = time.monotonic() - t0
                 time.sleep(5)
                 selected = v.tree()
@@ -397,7 +407,7 @@ def test_the_events_table_shows_the_recordings_events(viewer, demo_recording):
     table = panes(tree)["events"]
     inside = [n for n in tree if n["bounds"] and n["role"] == "label"
               and table[0] <= n["bounds"][0] < table[2] and table[1] <= n["bounds"][1] < table[3]]
-    texts = {n["label"] or n["value"] for n in inside}
+    texts = {text_of(n) for n in inside}
     assert {"Entity path", "Level", "Body"} <= texts, texts
     first = summary["events"][0]
     assert first["text"] in texts and first["level"] in texts, (first, texts)
@@ -411,7 +421,7 @@ def test_the_selection_panel_shows_the_recordings_properties(viewer, demo_record
     panel = {n["label"]: n["bounds"] for n in nodes if n["role"] == "pane"}.get("Selection panel")
     assert panel, "no selection panel"
     inside = [n for n in nodes if n["bounds"] and n["bounds"][0] >= panel[0] - 1]
-    texts = {n["label"] or n["value"] for n in inside}
+    texts = {text_of(n) for n in inside}
     assert {"PROPERTIES", "Run", "Model", "Software", "Summary"} <= texts, sorted(t for t in texts if t)
     props = summary["properties"]
     keys = {k for group in ("run", "summary") for k in props[group]}

@@ -160,6 +160,7 @@ def demo_recording(tmp_path_factory):
     assert r.returncode == 0, r.stdout + r.stderr
     summary = summarize_files(recording_files(rec))
     assert any("full ventilation onset" in e["text"] for e in summary["events"]), "the demo had no full ventilation"
+    assert "summary" in summary["properties"], f"the monitor did not close its recording (no summary property):\n{r.stdout}"
     return rec, summary
 
 

@@ -39,7 +39,7 @@ test-unpinned:
 	.venv-unpinned/bin/pip install -q -e '.[test]'
 	PROPVENT_UNPINNED=1 .venv-unpinned/bin/python -m pytest
 
-# The web viewer in a real browser (issue 21 item 8, tests/test_browser.py; ~5 min on 2 cores, outside `make test`):
+# The web viewer in a real browser (issue 21 item 8, tests/test_browser.py; ~4 min on 2 cores, outside `make test`):
 # Playwright from the [browser] extra drives the system Chromium, which this does not install (Debian:
 # apt-get install chromium; elsewhere PROPVENT_CHROMIUM=PATH). Never `playwright install`.
 CHROMIUM ?= $(or $(PROPVENT_CHROMIUM),/usr/bin/chromium)

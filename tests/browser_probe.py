@@ -3,7 +3,7 @@
 One recording served and one headless Chromium kept open (its DevTools port on loopback), then any number
 of quick looks at the same page (each a few seconds):
 
-    .venv/bin/python tests/browser_probe.py serve runs/demo      # review --web + Chromium; Ctrl-C stops both
+    .venv/bin/python tests/browser_probe.py serve runs/demo      # review --web + Chromium; Ctrl-C or SIGTERM stops both
     .venv/bin/python tests/browser_probe.py state                # the viewer's state report (views, ranges)
     .venv/bin/python tests/browser_probe.py tree [TEXT]          # AccessKit nodes (role, label, value, bounds)
     .venv/bin/python tests/browser_probe.py click LABEL          # click the button labelled LABEL
@@ -52,7 +52,13 @@ def serve(rec: str) -> int:
     chromium = subprocess.Popen([tb.CHROMIUM, "--headless", *tb.CHROMIUM_ARGS, f"--user-data-dir={profile}",
                                  "--remote-debugging-address=127.0.0.1", f"--remote-debugging-port={CDP}",
                                  f"--window-size={w},{h}", url], stderr=subprocess.DEVNULL)
-    print(f"Chromium on {url}, DevTools on 127.0.0.1:{CDP}; Ctrl-C stops it and the review", flush=True)
+    print(f"Chromium on {url}, DevTools on 127.0.0.1:{CDP}; Ctrl-C (or SIGTERM) stops it and the review",
+          flush=True)
+
+    def stop(*_):
+        raise KeyboardInterrupt
+    for sig in (signal.SIGINT, signal.SIGTERM):      # SIGINT too: a background job inherits it ignored
+        signal.signal(sig, stop)
     try:
         while chromium.poll() is None and review.poll() is None:
             time.sleep(1)

@@ -33,14 +33,14 @@ def kernel():
     if numba is None:
         raise RuntimeError("the compiled plant needs numba: pip install -e '.[fast]'")
     from plant_sim import physics as ph
-    from plant_sim import plant as pl
+    from plant_sim import control
     jit = numba.njit(cache=True)
     f = {name: jit(getattr(ph, name)) for name in (
         "propeller_inflow", "advance_ratio", "open_water_coefficient", "propeller_thrust", "inception_submergence",
         "actuator_disk_suction_head", "ventilated_fraction_step", "revolution_rate", "ventilated_thrust_ratio",
         "ventilated_thrust_factor", "torque_loss_factor", "propeller_torque", "motor_torque_step",
         "shaft_acceleration", "hull_resistance", "wind_force", "surge_acceleration")}
-    f.update({name: jit(getattr(pl, name)) for name in (
+    f.update({name: jit(getattr(control, name)) for name in (
         "speed_pi_command", "anti_spin_command", "blended_command", "pi_integrator_step", "power_reference_step",
         "mode_blend_step")})
     propeller_inflow, advance_ratio, open_water_coefficient = f["propeller_inflow"], f["advance_ratio"], \

@@ -171,7 +171,7 @@ def test_cli_compares_adverse_modes(tmp_path):
     """--adverse-modes runs the same strategies with each adverse controller and tables them side by side."""
     from conftest import run_propvent
     from core import config
-    from plant_sim.plant import ADVERSE_MODES
+    from plant_sim.control import ADVERSE_MODES
     a0 = config.plant_params()["control"]["adverse"]
     (other,) = [a for a in ADVERSE_MODES if a != a0]
     out = tmp_path / "reports"

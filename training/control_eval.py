@@ -200,7 +200,7 @@ def main(args) -> int:
                block=args.block, warmup=args.warmup, progress=not args.quiet, jobs=args.jobs)
     adverse0 = str(config.plant_params()["control"].get("adverse", "power"))
     adverse_modes = list(dict.fromkeys(x.strip() for x in getattr(args, "adverse_modes", "").split(",") if x.strip()))
-    from plant_sim.plant import ADVERSE_MODES
+    from plant_sim.control import ADVERSE_MODES
     bad = [a for a in adverse_modes if a not in ADVERSE_MODES]
     if bad:
         raise ValueError(f"unknown adverse modes {bad}; choose from {', '.join(ADVERSE_MODES)}")

@@ -80,7 +80,7 @@ reports: install
 	$(BIN)/propvent bench --rates 1000 --thrusters 1,4,16,40 --batch 1,10 --receive block --duration 10 --out reports/bench
 	$(BIN)/propvent bench --rates 1000 --thrusters 1 --batch 1 --receive block,spin --duration 10 --no-input-cost --out reports/bench_echo
 	$(BIN)/propvent bench --rates 1000 --thrusters 40 --batch 10 --receive block --duration 600 --echo-duration 10 --no-input-cost --out reports/bench_soak
-	$(BIN)/python -m monitor.bench_classifier --blocks --thrusters 1 40 --block 1 10 --samples 1000 > reports/bench/blocks.txt
+	$(BIN)/python -m propvent.bench_classifier --blocks --thrusters 1 40 --block 1 10 --samples 1000 > reports/bench/blocks.txt
 	$(BIN)/propvent drill --duration 1800 --thrusters 4 --out reports/drill
 
 .PHONY: reports

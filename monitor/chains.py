@@ -9,9 +9,9 @@ forks each monitor incarnation from it (monitor/supervisor.py).
 from __future__ import annotations
 
 from core import config, net, wire
-from monitor.classifier import Classifier
-from monitor.model_file import check_trigger, load_model, settings_for, shipped_name
-from monitor.pipeline import PipelineBank
+from chain.classifier import Classifier
+from chain.model_file import check_trigger, load_model, settings_for, shipped_name
+from chain.pipeline import PipelineBank
 
 
 class Chain:

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from core import wire
-from monitor.detector import features_block
+from chain.detector import features_block
 
 
 def features_of(mons: list, msgs: list) -> list:

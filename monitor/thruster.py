@@ -32,10 +32,10 @@ import numpy as np
 from core import config, wire
 from core.constants import WARMING
 from core.series import Histogram
-from monitor.classifier import Classifier
-from monitor.detector import Detector
-from monitor.model_file import check_pipeline, load_model, settings_for
-from monitor.pipeline import PipelineBank, PipelineSettings
+from chain.classifier import Classifier
+from chain.detector import Detector
+from chain.model_file import check_pipeline, load_model, settings_for
+from chain.pipeline import PipelineBank, PipelineSettings
 from monitor.inbox import features_of
 from monitor.stream_guard import BAD, StreamGuard
 from monitor.thruster_recording import ThrusterRecording

@@ -15,7 +15,7 @@ import numpy as np
 
 from core.conditions import Condition
 from core.constants import MODES
-from core.debounce import DebouncedSwitch
+from chain.debounce import DebouncedSwitch
 from plant_sim.plant import Plant, condition_seed
 from plant_sim.truth import category, label_states
 

@@ -11,7 +11,7 @@ import numpy as np
 
 # the drive's data-sheet constants, derived once for the plant and the monitor alike (issue 17: the same
 # bits on every machine)
-from core.drive import fit_open_water, open_water_coefficient, pmsm_flux_linkage  # noqa: F401
+from chain.drive import fit_open_water, open_water_coefficient, pmsm_flux_linkage  # noqa: F401
 
 # --- Electric propulsion system (section 2.1) -------------------------------------------------
 

@@ -12,7 +12,7 @@ separate processes over Zenoh on loopback. Measured, all from each sample's *sch
   process, losses (sequence gaps);
 - a bare Zenoh echo in the same run (source on core 0, echo on core 1) as the transport baseline;
 - the arithmetic floor of every run's shape (the monitor's features, classifier and strategy alone,
-  monitor.bench_classifier.floor) and the issue-18 ratio targets judged on this run
+  propvent.bench_classifier.floor) and the issue-18 ratio targets judged on this run
   (propvent/bench_report.py, with bench.md's tables).
 Timing on this VM is noisy (docs/sources.md): compare p50s and ratios within one run.
 """
@@ -146,7 +146,7 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
 def run_floor(model, thrusters, batch, repeat=3) -> dict | None:
     """The arithmetic floor of a run's shape, measured in this bench run: the monitor's own features,
     classifier and strategy (the configured default, the one the bench's monitor runs) on K real plant
-    streams in blocks of `batch` (monitor.bench_classifier.floor, no Zenoh, no decoding), in a helper
+    streams in blocks of `batch` (propvent.bench_classifier.floor, no Zenoh, no decoding), in a helper
     process on the monitor's core. us per sample per stage and "total"; None if the helper failed."""
     work = Path(tempfile.mkdtemp(prefix="propvent-bench-"))
     strategy = config.load("strategy.toml")["switching"]["default"]
@@ -404,7 +404,7 @@ if __name__ == "__main__":  # helper processes of the echo baseline
     if role == "source":
         _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
     elif role == "floor":
-        from monitor.bench_classifier import floor
+        from propvent.bench_classifier import floor
         config.write_json(sys.argv[7], {"floor": floor(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]),
                                                        repeat=int(sys.argv[5]), strategy=sys.argv[6])})
     elif role == "probe":

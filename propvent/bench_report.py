@@ -86,7 +86,7 @@ def markdown(res) -> str:
                if "not_real_time" in res else []),
              *(["## Ratio targets (issue 18)", "",
                 "Judged in this run: the monitor's CPU per sample over the arithmetic floor (its features, classifier "
-                "and strategy alone on real plant streams of the run's shape, `monitor.bench_classifier.floor`, on the "
+                "and strategy alone on real plant streams of the run's shape, `propvent.bench_classifier.floor`, on the "
                 "monitor's core; CPU time per sample against the monitor's CPU time), latencies against the bare echo of "
                 "the same rate and receive mode.", "",
                 *targets_text(res["targets"]), ""] if "targets" in res else []),

@@ -77,7 +77,8 @@ def check_model(model, strategy: str = "predict", trigger_model=None, duration: 
     given: the monitor's model follows the stream (monitor.chains.stream_chains, both checked here), no
     arguments; unless the run (`duration` s) is not longer than the MRU model's warm-up (60.5 s: the
     heave estimate's settling), where it would decide nothing: then the drive-only model, and `say` tells why."""
-    from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
+    from chain.classifier import Classifier
+    from chain.model_file import check_trigger, load_model, settings_for, shipped_name
     if model is None and trigger_model is None:
         from monitor.chains import stream_chains
         chains = stream_chains(strategy, 1)
@@ -93,7 +94,7 @@ def check_model(model, strategy: str = "predict", trigger_model=None, duration: 
         return path, ["--model", str(path)]
     settings = settings_for(manifest)
     tpath = config.model_path(trigger_model or shipped_name("horizon", settings.variant))
-    load_trigger(tpath, settings)
+    Classifier(check_trigger(tpath, settings)[0])     # the trigger's classifier is built as the monitor will
     return path, ["--model", str(path), "--trigger-model", str(tpath)]
 
 

@@ -30,7 +30,7 @@ def run_propvent(*args, timeout=120, check=True):
 def small_model(tmp_path_factory):
     """A real XGBoost model trained in seconds on a short simulation of conditions 12 (full
     ventilation in regular seas) and 7 (partial only), through the real pipeline, saved with a real manifest."""
-    from monitor.pipeline import PipelineSettings
+    from chain.pipeline import PipelineSettings
     from plant_sim.dataset import simulate
     from plant_sim.truth import category
     from core import conditions, config

@@ -6,9 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from monitor import model_file
-from monitor.features import Forecast, forecast_inputs, forecast_lags
-from monitor.pipeline import PipelineSettings, build_stages
+from chain import model_file
+from chain.features import Forecast, forecast_inputs, forecast_lags
+from chain.pipeline import PipelineSettings, build_stages
 from training import broad
 
 

@@ -144,7 +144,7 @@ def test_oracle_misses_nothing_and_switches_at_block_boundaries(closed_loop):
 
 def test_predict_runs_the_classifier(closed_loop):
     r3, r13 = closed_loop["predict"]
-    from monitor.pipeline import PipelineSettings
+    from chain.pipeline import PipelineSettings
     ps = r3["series"]["pred_state"]
     assert set(np.unique(ps)) <= {1, 2, 3, 4}                   # classified from the first sample (issue 19)
     warm = int(PipelineSettings.from_config().warmup_seconds * 1000)

@@ -61,7 +61,7 @@ def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("evaldata")
     for sea in ("regular", "irregular"):
         run_propvent("dataset", "--conditions", CONDS, "--duration", "20", "--out", str(root / sea), "--sea", sea)
-    from monitor.pipeline import PipelineSettings
+    from chain.pipeline import PipelineSettings
     from training import data, model
     cfg = data.training_config()
     rows, info = data.load_rows(("regular", "irregular"), cfg=cfg, data_root=str(root))

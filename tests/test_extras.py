@@ -18,8 +18,8 @@ class Block(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, Block())
 import logging
 logging.basicConfig(level=logging.INFO, format="%(message)s")
-import monitor.live, monitor.pipeline, training.control_eval, training.study, training.tune, propvent.cli  # noqa
-from monitor.classifier import Classifier, onnx_available
+import monitor.live, chain.pipeline, training.control_eval, training.study, training.tune, propvent.cli  # noqa
+from chain.classifier import Classifier, onnx_available
 assert not onnx_available()
 clf = Classifier("default", backend="auto")
 print("BACKEND", clf.backend)

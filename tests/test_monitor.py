@@ -18,12 +18,12 @@ import pytest
 
 from conftest import ROOT, propvent_cmd, run_propvent
 from monitor.live import BAD, Monitor
-from monitor.pipeline import FeaturePipeline, PipelineSettings
+from chain.pipeline import FeaturePipeline, PipelineSettings
 from monitor.recording_read import recording_files, summarize_files
 from plant_sim.dataset import simulate
 from core import conditions, config, net, wire
 from core.constants import WARMING
-from monitor.model_file import load_model
+from chain.model_file import load_model
 from training.model import predict_state
 
 SID = 4242
@@ -354,7 +354,7 @@ def test_motion_model_uses_and_needs_the_mru_channel(tmp_path):
     """Issue 9: a model of the motion feature set records its input; the monitor builds that pipeline,
     gives the same states live (singles and batches) as the replay, and refuses a stream without the
     MRU channel (counted, nothing accepted, no command)."""
-    from monitor.pipeline import PipelineSettings
+    from chain.pipeline import PipelineSettings
     from training import model as tmodel
     st = PipelineSettings.from_config(variant="motion")
     r = simulate(config.plant_params(), conditions.parse("12"), 12.0, seed=4)[0]
@@ -394,7 +394,7 @@ def test_thrusters_gathered_into_one_block_decide_as_each_alone(small_model):
     each thruster's own monitor taking its messages one by one: random batch lengths, mode changes,
     a thruster's two messages in one wake-up, a stream that ends and a new one."""
     from monitor.live import handle_items
-    from monitor.pipeline import PipelineBank, PipelineSettings
+    from chain.pipeline import PipelineBank, PipelineSettings
     runs = simulate(config.plant_params(), conditions.parse("12,7,28"), 6.0, seed=4)
     K = len(runs)
     rng = np.random.default_rng(3)

@@ -9,8 +9,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from monitor import pipeline as pl, stages
-from monitor.pipeline import (FeaturePipeline, PipelineBank, PipelineSettings, RollingRMS, Stage, SteadyKalman,
+from chain import pipeline as pl, stages
+from chain.pipeline import (FeaturePipeline, PipelineBank, PipelineSettings, RollingRMS, Stage, SteadyKalman,
                               build_stages)
 from plant_sim.dataset import simulate
 from core import conditions, config
@@ -26,7 +26,7 @@ def variant_settings(variant):
     model's: training/broad.py), so its stage computes something to compare."""
     st = PipelineSettings.from_config(variant=variant)
     if st.forecast:
-        from monitor.features import forecast_inputs
+        from chain.features import forecast_inputs
         rng = np.random.default_rng(9)
         n_in, n_h = len(forecast_inputs(st.forecast)), len(st.forecast["horizons"])
         st = dataclasses.replace(st, forecaster={"weights": (rng.normal(size=(n_h, n_in)) * 1e-3).tolist(),

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from conftest import run_propvent
-from core import config, drive, net
-from monitor import model_file
-from monitor.pipeline_settings import SETTING_RULES, PipelineSettings, differences
+from chain import drive, model_file
+from core import config, net
+from chain.pipeline_settings import SETTING_RULES, PipelineSettings, differences
 
 SHIPPED = ("default", "motion", "horizon", "horizon-motion")
 

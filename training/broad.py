@@ -82,11 +82,11 @@ def load_split(root: Path, split: str, settings):
 # --- the h/R forecaster ---------------------------------------------------------------------------
 
 def forecast_design(root: Path, split: str, settings, row_rate: float = 5.0):
-    """The forecaster's inputs (monitor/features.py forecast_inputs) at rows from the warm-up on, and the
+    """The forecaster's inputs (chain/features.py forecast_inputs) at rows from the warm-up on, and the
     true h/R at each horizon ahead of them (rows whose horizon runs past the stream's end are dropped);
     plus the true h/R now (persistence). Replayed through the one pipeline, stream by stream."""
-    from monitor.features import forecast_inputs
-    from monitor.pipeline import FeaturePipeline
+    from chain.features import forecast_inputs
+    from chain.pipeline import FeaturePipeline
     from plant_sim.dataset import read_condition
     from training.data import dataset_manifest
     fc, rate = settings.forecast, settings.sample_rate
@@ -252,7 +252,7 @@ def train(root: Path, variant: str, names: dict, nthread: int = 2) -> dict:
     validation split, save both with manifests (models/<name>)."""
     import xgboost as xgb
     from core.constants import STATE_NAMES
-    from monitor.pipeline import PipelineSettings
+    from chain.pipeline import PipelineSettings
     from training import data, model
     settings = PipelineSettings.from_config(variant=variant)
     cfg = data.training_config()
@@ -298,7 +298,7 @@ def learning_curve(root: Path, variant: str, fractions=(0.25, 0.5, 1.0)) -> list
     """The shipped trigger's configuration (its tau, hyperparameters, the operating point's budget)
     refitted on the first fraction of the train split's sea states, judged on the validation split:
     does more data help? (Choices stay as shipped; this only measures.)"""
-    from monitor.model_file import load_model, settings_for, shipped_name
+    from chain.model_file import load_model, settings_for, shipped_name
     from training import data, model
     _, sman, _ = load_model(shipped_name("states", variant))
     _, tman, _ = load_model(shipped_name("horizon", variant))
@@ -334,7 +334,7 @@ def calm_groups(rows) -> set:
 def report(root: Path, out: Path, variants=("forecast", "motion_forecast")) -> dict:
     """Scores of the shipped broad models on the test split (never used for a choice): out/broad.json
     and out/broad.md."""
-    from monitor.model_file import load_model, settings_for, shipped_name
+    from chain.model_file import load_model, settings_for, shipped_name
     from training import episodes, metrics, model
     res = {}
     for v in variants:
@@ -453,7 +453,7 @@ def main(argv=None) -> int:
         print(f"simulated in {time.perf_counter() - t0:.0f} s -> {a.root}")
         return 0
     if a.step == "train":
-        from monitor.model_file import shipped_name
+        from chain.model_file import shipped_name
         for variant in a.variants.split(","):
             train(a.root, variant, {k: a.models / f"{shipped_name(kind, variant)}.ubj"
                                     for k, kind in (("states", "states"), ("trigger", "horizon"))}, nthread=a.jobs)

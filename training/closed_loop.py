@@ -4,16 +4,16 @@ switch less often in vain than switching on any ventilation?
 
 Loop (`run_closed_loop`): one batch `Plant` steps all n conditions together in blocks of `block`
 samples (default 10 = 10 ms at 1 kHz). After each block the monitor's own loop runs on it,
-`monitor.detector.step_block` over one `monitor.detector.Detector` per condition (their filters rows
+`chain.detector.step_block` over one `chain.detector.Detector` per condition (their filters rows
 of one `PipelineBank`, one batched classifier call on the (n block, n_features) feature rows, then
-each condition's strategy of `monitor.strategy.make_strategy` sample by sample; nothing is
+each condition's strategy of `chain.strategy.make_strategy` sample by sample; nothing is
 re-implemented here). The mode a strategy holds at the end of a block
 is applied with `plant.set_mode(mode, which=c)` at the next block boundary, so a decision reaches
 the plant 1-10 samples (at most 10 ms at the defaults) after the sample that caused it, like a
 command over the wire.
 
 Warm-up (issue 19): runs count from the first sample of each stream, as the live monitor meets it. The
-strategy objects exist from t = 0 and each is wrapped in `monitor.strategy.WarmingUp` by the same
+strategy objects exist from t = 0 and each is wrapped in `chain.strategy.WarmingUp` by the same
 Detector as in the live monitor: no decision (normal mode) until the pipeline's features are valid
 (PipelineSettings.warmup_seconds). `--warmup S` (default 0) still lets a run skip its first S s, both
 from acting and from counting, for comparison with earlier reports (which used 5 s).
@@ -183,9 +183,9 @@ class Models:
     the 4-state classifier and, if its file exists, the horizon trigger (classifier, threshold)."""
 
     def __init__(self, variant: str | None = None, states=None, trigger=None, settings=None):
-        from monitor.model_file import load_model, load_trigger, settings_for, shipped_name
-        from monitor.pipeline import PipelineSettings
-        from monitor.classifier import Classifier
+        from chain.model_file import check_trigger, load_model, settings_for, shipped_name
+        from chain.pipeline import PipelineSettings
+        from chain.classifier import Classifier
         from core import config
         if settings is None:
             settings = PipelineSettings.from_config(variant=variant)
@@ -202,8 +202,8 @@ class Models:
         trigger = trigger or shipped_name("horizon", self.variant)
         path = config.model_path(trigger)
         if path.is_file():
-            clf, thr, _ = load_trigger(path, settings)
-            self.trigger, self.trigger_path = (clf, thr), path
+            booster, thr, _ = check_trigger(path, settings)
+            self.trigger, self.trigger_path = (Classifier(booster), thr), path
 
 
 def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duration: float, models: "Models | None" = None,
@@ -238,8 +238,8 @@ def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duratio
 def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rate, block, warmup, params,
                      true_level, strategy_cfg, keep_series, progress) -> tuple[list[dict], np.ndarray]:
     """One closed-loop pass: (results per condition, the level series (n, N) of this run)."""
-    from monitor.detector import Detector, features_block, step_block
-    from monitor.pipeline import PipelineBank, PipelineSettings
+    from chain.detector import Detector, features_block, step_block
+    from chain.pipeline import PipelineBank, PipelineSettings
     from plant_sim.plant import Plant
     from plant_sim.truth import category, label_states
     from core import config
@@ -278,8 +278,8 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
 
     t_wall, t_cpu = time.perf_counter(), time.process_time()
     plant = Plant(params, conditions, sea, seed, rate)
-    # the monitor's own loop (monitor/detector.py), one Detector per condition, their filters rows of one
-    # bank: one block call per plant block (bit-for-bit the per-sample features: monitor/pipeline.py);
+    # the monitor's own loop (chain/detector.py), one Detector per condition, their filters rows of one
+    # bank: one block call per plant block (bit-for-bit the per-sample features: chain/pipeline.py);
     # the mode a block ran in is known at its start
     bank = PipelineBank(settings, n) if strategy_name in FEATURE_STRATEGIES else None
     dets = None if strategy_name == "never" else [

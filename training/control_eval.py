@@ -219,7 +219,7 @@ def main(args) -> int:
     summary = summarise(results)
     models = {}
     if any(s in CLASSIFIER_STRATEGIES for s in strategies):
-        from monitor.model_file import shipped_name
+        from chain.model_file import shipped_name
         for k, v in enumerate(variants):
             models[v] = {"states": config.shown(config.model_path(args.model if k == 0 and args.model else
                                                                   shipped_name("states", v))),

@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from core.constants import FULL
-from monitor.pipeline import FeaturePipeline, PipelineSettings
-from monitor.stages import mode_values
+from chain.pipeline import FeaturePipeline, PipelineSettings
+from chain.stages import mode_values
 from plant_sim.dataset import read_condition
 from core import config
 

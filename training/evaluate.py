@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from core import conditions, config
-from monitor.model_file import load_model
+from chain.model_file import load_model
 from training import data, model
 from training.eval_figures import _plt, fig_category, fig_convergence  # noqa: F401  (_plt: tests/test_extras.py)
 from training.eval_tables import (ALGORITHMS, MODEL_LABELS, OPTIMIZERS, PAPER, SEA_NAMES, Context,  # noqa: F401
@@ -197,7 +197,7 @@ def report_main(a) -> int:
 # --------------------------------------------------------------------------------------------
 
 def sea_state_main(a) -> int:
-    from monitor.model_file import settings_for
+    from chain.model_file import settings_for
     from plant_sim.dataset import simulate, state_shares
     from plant_sim.truth import category
     cfg = data.training_config()
@@ -272,7 +272,7 @@ def table5_models_main(a) -> int:
     each model of --table5-models, on the Table 1 datasets of --data-root, rows from that model's own
     pipeline warm-up (PipelineSettings.warmup_seconds, where the monitor starts deciding), beside the
     paper's. Writes table5.json and table5.md (report_markdown.section_table5) to --out."""
-    from monitor.model_file import settings_for
+    from chain.model_file import settings_for
     seas = tuple(s for s in a.seas.split(",") if s)
     names = [m for m in a.table5_models.split(",") if m] or [config.default_model_name(), config.default_model_name(mru=True)]
     T5, info, verif = {}, None, None

@@ -91,7 +91,7 @@ def evaluate(seas, cfg, data_root, hyper: dict, weights: str, seed: int, nthread
              horizon_variants=("drive", "motion"), progress=print) -> dict:
     """Every feature set, both kinds and the oracle on the held-out sea-state folds (module docstring)."""
     from core import conditions
-    from monitor.pipeline import PipelineSettings
+    from chain.pipeline import PipelineSettings
     t0 = time.perf_counter()
     fold_of = sea_state_folds(conditions.table(), int(cfg["folds"]["sea_states_per_fold"]))
     row_dt = 1.0 / cfg["rows"]["train_rate"]

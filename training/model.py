@@ -1,6 +1,6 @@
 """XGBoost models with manifests: fit, and save as <name>.ubj + <name>.json.
 
-Loading (with the manifest check against the pipeline settings) is monitor.model_file's job: the
+Loading (with the manifest check against the pipeline settings) is chain.model_file's job: the
 monitor is the one that refuses a model trained with other settings (principle 1).
 """
 from __future__ import annotations
@@ -69,7 +69,7 @@ def predict_proba(booster: xgb.Booster, X) -> np.ndarray:
 
 
 def predict_state(booster: xgb.Booster, X) -> np.ndarray:
-    """Batch predictions, states 1..4 (training and evaluation; the monitor uses monitor.classifier)."""
+    """Batch predictions, states 1..4 (training and evaluation; the monitor uses chain.classifier)."""
     p = booster.inplace_predict(np.asarray(X, np.float32))
     return np.argmax(p, axis=1) + 1
 

@@ -23,7 +23,7 @@ LABELS = {"forecast": "drive only (current + speed)", "motion_forecast": "drive 
 
 def compute(root: Path, variant: str, nthread: int = 1, progress=print) -> dict:
     """The curve of one feature set's shipped trigger on the validation split."""
-    from monitor.model_file import load_model, settings_for, shipped_name
+    from chain.model_file import load_model, settings_for, shipped_name
     from training import data, model
     _, sman, _ = load_model(shipped_name("states", variant))
     settings = settings_for(sman)

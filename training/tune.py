@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from core import config
-from monitor.pipeline import PipelineSettings
+from chain.pipeline import PipelineSettings
 from training import data, episodes, metrics, model, targets
 from training.optimizers import NAMES
 from training.search import minimize

@@ -38,7 +38,7 @@ class Drill:
         self.creds["monitor"] = self.creds["monitor1"]
         self.ep = f"tcp/127.0.0.1:{net.free_port()}"
         self.model = check_model(a.model)[0]
-        from monitor.model_file import load_model, settings_for
+        from chain.model_file import load_model, settings_for
         self.mode_window = float(config.load("runtime.toml")["monitor"]["mode_window"])
         self.warmup_s = settings_for(load_model(self.model)[1]).warmup_seconds   # a restarted monitor's first decision
         self.procs: dict[str, subprocess.Popen] = {}

@@ -1,10 +1,10 @@
 """Per-call cost of one-row classification: XGBoost inplace_predict vs the compiled and ONNX paths;
 the block path's cost per stage.
 
-    python -m monitor.bench_classifier [--calls 5000] [--depth 4] [--rounds 50 200] [--cpu 1] [--gap-ms 1]
-    python -m monitor.bench_classifier --monitor-path [--model default] [--cpu 1] [--gap-ms 1]
-    python -m monitor.bench_classifier --rows-vs-block [--model default] [--gap-ms 1]
-    python -m monitor.bench_classifier --blocks [--thrusters 1 4 40] [--block 1 10] [--model default] [--gap-ms 1]
+    python -m propvent.bench_classifier [--calls 5000] [--depth 4] [--rounds 50 200] [--cpu 1] [--gap-ms 1]
+    python -m propvent.bench_classifier --monitor-path [--model default] [--cpu 1] [--gap-ms 1]
+    python -m propvent.bench_classifier --rows-vs-block [--model default] [--gap-ms 1]
+    python -m propvent.bench_classifier --blocks [--thrusters 1 4 40] [--block 1 10] [--model default] [--gap-ms 1]
         [--strategy predict|horizon]
 
 Trains synthetic multi:softprob models (4 features, 4 classes, nthread=1) and times single-row
@@ -45,7 +45,7 @@ import time
 import numpy as np
 import xgboost as xgb
 
-from monitor.classifier import Classifier, onnx_available
+from chain.classifier import Classifier, onnx_available
 
 N_FEATURES, N_CLASSES = 4, 4
 
@@ -150,7 +150,7 @@ def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: 
 def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total: int = 4000) -> list[tuple]:
     """(what, us per row median, p90) for the model's compiled classifier: one row per call
     (`predict_proba_one`) and one `predict_proba` call per block of n rows."""
-    from monitor.model_file import load_model, settings_for
+    from chain.model_file import load_model, settings_for
     booster, manifest, _ = load_model(model)
     clf = Classifier(booster, backend="compiled")
     X = _plant_features(4, 1000, settings=settings_for(manifest))[0].reshape(-1, clf.n_features)
@@ -166,7 +166,7 @@ def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total:
 def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0, settings=None):
     """K real plant streams (the 32 conditions, repeated), their features (with `settings`: a model's
     pipeline settings; default: the configured ones), and raw samples."""
-    from monitor.pipeline import PipelineBank
+    from chain.pipeline import PipelineBank
     from plant_sim.plant import Plant
     from core import conditions, config
     conds = conditions.parse("all")
@@ -182,9 +182,9 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     """us per sample per stage of the monitor's block path (or, per_sample=True, its per-sample path)
     for K thrusters in blocks of n samples. strategy "horizon": with the shipped trigger model of the
     model's feature set, as the live monitor builds it."""
-    from monitor.model_file import check_trigger, load_model, settings_for, shipped_name
-    from monitor.pipeline import FeaturePipeline, PipelineBank
-    from monitor.strategy import make_strategy
+    from chain.model_file import check_trigger, load_model, settings_for, shipped_name
+    from chain.pipeline import FeaturePipeline, PipelineBank
+    from chain.strategy import make_strategy
 
     booster, manifest, _ = load_model(model)       # checked against, and run with, the model's own feature set
     settings = settings_for(manifest)

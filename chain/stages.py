@@ -1,7 +1,7 @@
 """The pipeline's recursions and stages: each recursion written once, as a function of plain numbers
 that works unchanged on Python floats and on numpy arrays (`kalman_step`, `ordered_sum`,
-`mean_square`), and the stages that call them (monitor/pipeline.py explains why that makes its drivers
-bit-for-bit equal; monitor/features.py holds the further stages).
+`mean_square`), and the stages that call them (chain/pipeline.py explains why that makes its drivers
+bit-for-bit equal; chain/features.py holds the further stages).
 
 Stages. The pipeline is a chain of `Stage`s over named signals. The raw inputs are ``i_a``, ``i_b``,
 ``i_c`` [A], ``speed_rpm`` and ``drive_mode`` ("normal"/"adverse" or 0/1); each stage reads named
@@ -14,7 +14,7 @@ signals and adds its own outputs; the features are the signals named in
 - ``reset(k)``: thruster k starts a new stream.
 tests/test_pipeline.py::test_every_stage_block_equals_step runs every stage of the configured
 pipeline both ways with random blocks and restarts, so a stage whose block form is wrong fails there.
-To add a feature: write a Stage, append it in `build_stages` (monitor/pipeline.py), name its output in
+To add a feature: write a Stage, append it in `build_stages` (chain/pipeline.py), name its output in
 configs/pipeline.toml feature_names (models trained before then are refused: the manifest records
 the settings).
 
@@ -32,7 +32,7 @@ from typing import Sequence
 import numpy as np
 
 # block() runs numpy across thrusters when a block has at least this many of them, else the float
-# recursion thruster by thruster (both exact; measured crossover on this VM, monitor.bench_classifier)
+# recursion thruster by thruster (both exact; measured crossover on this VM, propvent.bench_classifier)
 VECTOR_ROWS = 8
 
 

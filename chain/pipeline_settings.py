@@ -1,7 +1,7 @@
 """The pipeline's settings: everything that shapes the features (`PipelineSettings`, stored in every
 model manifest), the feature names of a variant's groups, and comparing two settings by what they
 mean (`differences`, SETTING_RULES: a model trained on another machine loads here). The stages are
-monitor/stages.py, the drivers monitor/pipeline.py."""
+chain/stages.py, the drivers chain/pipeline.py."""
 from __future__ import annotations
 
 import functools
@@ -10,8 +10,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core import drive
-from monitor.stages import design_kalman
+from chain import drive
+from chain.stages import design_kalman
 
 # raw signals of every sample: phase currents [A], measured speed [rpm], the drive's mode, and the
 # optional motion reference unit's vertical acceleration at the stern [m/s^2, z up] (0 when absent:
@@ -35,7 +35,7 @@ class PipelineSettings:
     feature_names: tuple = PAPER_FEATURES
     variant: str = "paper"
     inputs: tuple = ()
-    drive_model: dict | None = None    # the drive's and ship's constants (monitor/features.py TorqueLoss)
+    drive_model: dict | None = None    # the drive's and ship's constants (chain/features.py TorqueLoss)
     episode: dict | None = None        # torque-loss episode thresholds (EpisodeClock)
     lags: dict | None = None           # lagged signals and lags [s] (Lags)
     heave: dict | None = None          # stern heave from the MRU (Submergence)
@@ -78,7 +78,7 @@ class PipelineSettings:
     def warmup_seconds(self) -> float:
         """How long after a stream's first sample (or a gap) the features are valid [s]: the longest
         history a feature looks back over (RMS window, lags, the heave estimate's settling) plus the
-        Kalman filters' settling (`kalman_settle_seconds`). Decisions wait this long (monitor/strategy.py
+        Kalman filters' settling (`kalman_settle_seconds`). Decisions wait this long (chain/strategy.py
         WarmingUp). Derived from the settings, so it is not a setting of its own."""
         longest = self.rms_window
         if self.lags:
@@ -126,7 +126,7 @@ def _settle_seconds(rate, speed_q, speed_r, current_q, current_r, residual) -> f
 # --- comparing settings by what they mean ------------------------------------------------------
 # Every value a manifest records is either copied from a config file's text (a window, a Kalman q, a
 # lag: the same decimal parses to the same double on every machine, so any difference is a real change)
-# or derived by computation (the drive model's torque constant, K_Q fit, inflow: core/drive.py), whose
+# or derived by computation (the drive model's torque constant, K_Q fit, inflow: chain/drive.py), whose
 # last bits may differ between machines' maths libraries. Names, integers, choices, list lengths and
 # copied numbers are compared exactly; derived floats with a relative tolerance far below any physical
 # change. A rule per path; paths not listed are exact.
@@ -189,7 +189,7 @@ def feature_group_names(groups, lags: dict | None, heave: dict | None, forecast:
         elif g == "heave":
             out += ["z_hat", "vz_hat", "h_hat"] + [f"h_hat_lag{lag:g}" for lag in heave["lags"]] + ["dh_hat"]
         elif g == "forecast":
-            from monitor.features import forecast_names
+            from chain.features import forecast_names
             out += forecast_names(forecast["horizons"])
         else:
             raise ValueError(f"unknown feature group {g!r} in configs/pipeline.toml [variants] "

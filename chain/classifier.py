@@ -16,7 +16,7 @@ x 4 classes, 350-550 us at 200 x 4 here). Two exact faster paths:
   (onnxmltools), run by onnxruntime on one thread through a pre-bound I/O binding.
 
 Measured for the shipped model's shape (67 rounds x 4 classes, depth 4) on this 2-vCPU VM
-(``python -m monitor.bench_classifier --rows-vs-block [--gap-ms 1]``): compiled, one row per call
+(``python -m propvent.bench_classifier --rows-vs-block [--gap-ms 1]``): compiled, one row per call
 ~2 us back to back; a block costs ~1 us per row (the trees themselves) from 10 rows up. Through
 onnx a single row costs ~11 us back to back; both ~27 us with 1 ms sleeps between calls.
 "auto" takes compiled, else onnx if its packages are installed, else XGBoost, and logs which it
@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 import xgboost as xgb
 
+from chain.model_file import read_booster
 from core import config
 
 log = logging.getLogger(__name__)
@@ -89,7 +90,6 @@ class ConversionError(RuntimeError):
 def _load_booster(booster_or_path) -> tuple[xgb.Booster, str]:
     if isinstance(booster_or_path, xgb.Booster):
         return booster_or_path, "<Booster>"
-    from monitor.model_file import read_booster
     path = config.model_path(booster_or_path)
     if not path.is_file():
         raise FileNotFoundError(f"model file {path} not found (train one with `propvent train` or pass a path "

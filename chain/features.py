@@ -3,8 +3,8 @@ load, how long a torque loss has lasted, the recent past, and, with a motion ref
 propeller's submergence.
 
 Each recursion is written once as plain arithmetic that works on Python floats and numpy arrays
-alike (principle 1; monitor/pipeline.py explains why that makes the drivers bit-for-bit equal), and
-each stage follows monitor/stages.py's `Stage` interface (step per sample, block per array).
+alike (principle 1; chain/pipeline.py explains why that makes the drivers bit-for-bit equal), and
+each stage follows chain/stages.py's `Stage` interface (step per sample, block per array).
 
 Physics (SI; sign conventions: z up, torque and speed positive ahead):
 - `shaft_load_torque`: eq. (2) solved for the propeller's load, Q_p = Q_m - I_s domega/dt - k_omega
@@ -26,8 +26,8 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from core.drive import open_water_coefficient as horner   # the K_Q polynomial, one definition (Horner)
-from monitor.stages import Stage
+from chain.drive import open_water_coefficient as horner   # the K_Q polynomial, one definition (Horner)
+from chain.stages import Stage
 
 TWO_PI = 2.0 * math.pi
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import xgboost as xgb
 
 from core import config
-from monitor.pipeline import PipelineSettings
+from chain.pipeline import PipelineSettings
 
 
 def load_manifest(name_or_path=None) -> tuple[Path, dict]:
@@ -110,16 +110,9 @@ def shipped_name(kind: str, variant: str) -> str:
 
 def check_trigger(name_or_path, settings: PipelineSettings):
     """A horizon trigger model for a monitor whose pipeline has `settings`, checked but not yet built:
-    (booster, threshold, manifest). Refuses a model of another kind or trained with other settings."""
+    (booster, threshold, manifest; chain/classifier.py builds its Classifier). Refuses a model of another kind or trained with other settings."""
     booster, manifest, path = load_model(name_or_path, settings)
     trig = manifest.get("trigger") or {}
     if manifest.get("model_kind") != "horizon" or "threshold" not in trig:
         raise ValueError(f"model {path} is not a horizon trigger (train one with `propvent train --kind horizon`)")
     return booster, float(trig["threshold"]), manifest
-
-
-def load_trigger(name_or_path, settings: PipelineSettings):
-    """`check_trigger`, with the classifier built: (Classifier, threshold, manifest)."""
-    from monitor.classifier import Classifier
-    booster, threshold, manifest = check_trigger(name_or_path, settings)
-    return Classifier(booster), threshold, manifest

@@ -14,14 +14,14 @@ so the three give bit-for-bit identical features; tests/test_pipeline.py proves 
 streams with random block sizes, restarts and mode changes.
 
 Stages: the pipeline is a chain of `Stage`s over named signals (the interface, how to add a
-feature, the default stages: monitor/stages.py); the features are the signals named in
+feature, the default stages: chain/stages.py); the features are the signals named in
 `PipelineSettings.feature_names`.
 Features (SI): omega [rad/s], domega [rad/s^2], i_rms [A], di_rms [A/s] (the paper's four), and
 mode (0 normal, 1 adverse): the drive's own control mode, carried by every sample, because adverse
 mode (power control) changes how a ventilation looks in current and speed.
 
-Files: the settings and their comparison are monitor/pipeline_settings.py, the recursions and the
-default stages monitor/stages.py, the further stages monitor/features.py; this file builds the
+Files: the settings and their comparison are chain/pipeline_settings.py, the recursions and the
+default stages chain/stages.py, the further stages chain/features.py; this file builds the
 chain (`build_stages`) and drives it.
 """
 from __future__ import annotations
@@ -32,9 +32,9 @@ from typing import Sequence
 import numpy as np
 
 from core.constants import RPM
-from monitor import features as ft
-from monitor.pipeline_settings import INPUTS, PipelineSettings
-from monitor.stages import ControlMode, RollingRMS, Stage, SteadyKalman
+from chain import features as ft
+from chain.pipeline_settings import INPUTS, PipelineSettings
+from chain.stages import ControlMode, RollingRMS, Stage, SteadyKalman
 
 # update_block runs blocks of at most this many samples (m x n) through the per-sample path, which is
 # cheaper than the ~25 us fixed cost of the array path at that size (measured on this VM)

@@ -13,10 +13,10 @@ around it the stream guard, scoring, recording and publishing) and the closed-lo
 - `features_block` and `Detector.decide`: the same two halves, for a caller that handles a
   detector's failure alone (the live monitor's `handle_items`);
 - `Detector.one`: one sample on the per-sample path (plain floats, no numpy), bit-for-bit the block
-  path's numbers (monitor/pipeline.py; tests/test_monitor.py, tests/test_pipeline.py).
+  path's numbers (chain/pipeline.py; tests/test_monitor.py, tests/test_pipeline.py).
 
 States are the classifier's most probable (1..4), WARMING (5) while the strategy warms up (no
-decision: monitor.strategy.WarmingUp), or given by the caller (the oracle's true states).
+decision: chain.strategy.WarmingUp), or given by the caller (the oracle's true states).
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ from typing import NamedTuple
 import numpy as np
 
 from core.constants import WARMING
-from monitor.pipeline import PipelineBank, PipelineSettings
-from monitor.strategy import make_strategy
+from chain.pipeline import PipelineBank, PipelineSettings
+from chain.strategy import make_strategy
 
 STAGES = ("features", "classifier")     # what the detector times itself (into its stage_ns)
 
@@ -45,8 +45,8 @@ class Step(NamedTuple):
 class Detector:
     """One thruster's features -> classifier -> strategy loop.
 
-    strategy: a monitor.strategy name; settings: the pipeline's (default: the bank's, else the
-    configured ones); classifier: a monitor.classifier.Classifier of the 4 states (None: a strategy
+    strategy: a chain.strategy name; settings: the pipeline's (default: the bank's, else the
+    configured ones); classifier: a chain.classifier.Classifier of the 4 states (None: a strategy
     that needs none, e.g. observer, oracle); trigger: (Classifier, threshold) of the horizon strategy;
     bank, row: the PipelineBank this thruster's filters are row `row` of (None: no features, a
     strategy that acts on given states only); strategy_cfg, plant_params: for make_strategy (default

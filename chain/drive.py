@@ -1,15 +1,16 @@
 """The drive's data sheet: the constants a drive and the ship's documents give, derived once.
 
-The plant (plant_sim) and the monitor's features and observer (monitor/) read the same few constants
-of the motor, shaft and propeller. Each derived constant is one small function here, so neither side
-re-derives it, and the monitor does not import the simulator to know its drive.
+The plant (plant_sim) and the chain's features and observer read the same few constants of the motor,
+shaft and propeller. Each derived constant is one small function here, and `drive_constants` the one
+place they are gathered, so no side re-derives them and the chain does not import the simulator to
+know its drive.
 
 Every value is derived deterministically (issue 17): the same bits on every CPU. IEEE-754 basic
 operations (+ - * / sqrt) are correctly rounded everywhere; the one least-squares fit is solved in
 exact rational arithmetic instead of LAPACK, whose last bits depend on the machine's BLAS kernels.
 Only `math.exp` (orbital_inflow_per_metre) is left to the C library, which may differ by an ulp
 between libm versions: the model manifest check compares derived floats with a relative tolerance
-(monitor/pipeline_settings.py SETTING_RULES), so that ulp is never a refusal.
+(chain/pipeline_settings.py SETTING_RULES), so that ulp is never a refusal.
 """
 from __future__ import annotations
 
@@ -85,22 +86,32 @@ def orbital_inflow_per_metre(period: float, depth: float, g: float) -> float:
     return w * math.exp(-(w * w / g) * depth)
 
 
-def drive_model(plant: dict, torque_loss: dict) -> dict:
-    """The drive's and ship's constants the monitor may know (monitor/features.py TorqueLoss): motor
-    torque per RMS ampere, shaft inertia and friction, the open-water K_Q curve and diameter, water
-    density, the calm-water inflow, shaft depth; from configs/plant.toml (here the plant's own file, as a
-    drive's data sheet would give them) and configs/pipeline.toml [torque_loss]."""
+def drive_constants(plant: dict) -> dict:
+    """The drive's and ship's constants from configs/plant.toml alone (here the plant's own file, as a
+    drive's data sheet would give them): motor torque per RMS ampere k_t, shaft inertia Is and friction
+    k_omega, water density rho, diameter D and radius R, the open-water K_Q fit, the calm-water inflow
+    va_nominal, shaft depth h0. Every reader of the drive (the observer, `drive_model`) takes them here."""
     sh, pr, sp, env = plant["shaft"], plant["propeller"], plant["ship"], plant["environment"]
     return {"k_t": float(torque_per_rms_ampere(plant["motor"])), "Is": float(sh["Is"]),
             "k_omega": float(sh["k_omega"]), "rho": float(env["rho_w"]), "D": float(pr["D"]),
             "kq_coeffs": list(fit_open_water(pr["J_table"], pr["KQ_table"])),
-            "J_lo": float(torque_loss["J_range"][0]), "J_hi": float(torque_loss["J_range"][1]),
-            "va_nominal": float(nominal_inflow(sp)),
-            "orbital_per_m": float(orbital_inflow_per_metre(float(torque_loss["orbital_period"]),
-                                                            sp["shaft_depth"], env["g"])),
-            "h0": float(sp["shaft_depth"]), "R": float(pr["D"]) / 2.0}
+            "va_nominal": float(nominal_inflow(sp)), "h0": float(sp["shaft_depth"]), "R": float(pr["D"]) / 2.0}
+
+
+def drive_model(plant: dict, torque_loss: dict) -> dict:
+    """The drive's and ship's constants the monitor may know (chain/features.py TorqueLoss, stored in a
+    model's manifest): `drive_constants`, with the advance-ratio range and the orbital inflow per metre
+    of configs/pipeline.toml [torque_loss]."""
+    c = drive_constants(plant)
+    out = {k: c[k] for k in ("k_t", "Is", "k_omega", "rho", "D", "kq_coeffs")}
+    out.update({"J_lo": float(torque_loss["J_range"][0]), "J_hi": float(torque_loss["J_range"][1]),
+                "va_nominal": c["va_nominal"],
+                "orbital_per_m": float(orbital_inflow_per_metre(float(torque_loss["orbital_period"]),
+                                                                plant["ship"]["shaft_depth"], plant["environment"]["g"])),
+                "h0": c["h0"], "R": c["R"]})
+    return out
 
 
 # which of drive_model's values are computed (a relative tolerance when a manifest is checked) and which
-# are copied from the configs (compared exactly): monitor/pipeline_settings.py SETTING_RULES reads this
+# are copied from the configs (compared exactly): chain/pipeline_settings.py SETTING_RULES reads this
 DERIVED = ("k_t", "kq_coeffs", "va_nominal", "orbital_per_m", "R")

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from core import drive
-from core.debounce import DebouncedSwitch
+from chain import drive
+from chain.debounce import DebouncedSwitch
 
 
 class LoadTorqueObserver:
@@ -38,15 +38,15 @@ class ObserverStrategy:
     name = "observer"
 
     def __init__(self, ocfg: dict, swcfg: dict, plant: dict, settings):
-        sh, mo, pr, sp, env = plant["shaft"], plant["motor"], plant["propeller"], plant["ship"], plant["environment"]
-        self.obs = LoadTorqueObserver(sh["Is"], sh["k_omega"], ocfg["w0"], ocfg["zeta"], 1.0 / settings.sample_rate)
+        dm = drive.drive_constants(plant)                               # the drive model, derived once there
+        self.obs = LoadTorqueObserver(dm["Is"], dm["k_omega"], ocfg["w0"], ocfg["zeta"], 1.0 / settings.sample_rate)
         names = list(settings.feature_names)
         self.k_irms, self.k_omega = names.index("i_rms"), names.index("omega")   # smoothed RMS current, shaft speed
-        self.k_torque = drive.torque_per_rms_ampere(mo)                 # Q_m = k_torque * I_rms
-        self.KQ = drive.fit_open_water(pr["J_table"], pr["KQ_table"])
-        self.Va = drive.nominal_inflow(sp)                               # nominal inflow: the drive does not know Va
-        self.rhoD5 = env["rho_w"] * pr["D"] ** 5
-        self.D = pr["D"]
+        self.k_torque = dm["k_t"]                                       # Q_m = k_torque * I_rms
+        self.KQ = dm["kq_coeffs"]
+        self.Va = dm["va_nominal"]                                      # nominal inflow: the drive does not know Va
+        self.rhoD5 = dm["rho"] * dm["D"] ** 5
+        self.D = dm["D"]
         self.on_below, self.off_above = ocfg["on_below"], ocfg["off_above"]
         self.flag = False
         self.beta_hat = 1.0

@@ -16,9 +16,9 @@ the drill:
 - kills (-9) and restarts the plant and the router, timing the recovery.
 It writes drill.json and drill.md under --out and prints the table.
 
-Layout: orchestration.py (processes, schedule, faults), attacks.py (the hostile messages and
-commands), watch.py (the observer), scoring.py (figures and targets), report.py (drill.md);
-the router is `propvent router` (propvent/router.py), the product's own.
+Layout: orchestration.py (processes, schedule, attacks), outages.py (kills, freezes, restarts),
+attacks.py (the hostile messages and commands), watch.py (the observer), scoring.py (figures and
+targets), report.py (drill.md); the router is `propvent router` (propvent/router.py), the product's own.
 """
 from __future__ import annotations
 

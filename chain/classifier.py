@@ -215,6 +215,26 @@ def compiled_library(booster: xgb.Booster) -> Path:
     return path
 
 
+# One backend interface: every runner has `one_list(x)` (a row -> n_classes Python floats: the monitor's
+# per-sample call), `one(x)` (a row -> (n_classes,) float32) and `batch(X)` ((k, n_features) ->
+# (k, n_classes) float32); `Classifier` calls only these.
+
+class _XGBoostRunner:
+    """XGBoost's own ``inplace_predict`` on the classifier's one-thread copy of the Booster."""
+
+    def __init__(self, booster: xgb.Booster):
+        self._booster = booster
+
+    def one_list(self, x) -> list[float]:
+        return self._booster.inplace_predict(np.asarray(x, np.float32).reshape(1, -1))[0].tolist()
+
+    def one(self, x: np.ndarray) -> np.ndarray:
+        return self._booster.inplace_predict(x.reshape(1, -1))[0]
+
+    def batch(self, X: np.ndarray) -> np.ndarray:
+        return self._booster.inplace_predict(X)
+
+
 class _CompiledRunner:
     """The compiled trees through ctypes: ``predict_batch(const float *X, int n, float *out)``.
 
@@ -303,6 +323,9 @@ class _OnnxRunner:
         self._run_bound(self._binding)
         return self._out[0].copy()           # the buffer is reused by the next call
 
+    def one_list(self, x) -> list[float]:
+        return self.one(x).tolist()
+
     def batch(self, X: np.ndarray) -> np.ndarray:
         X = np.ascontiguousarray(X, dtype=np.float32)
         return self.session.run([self.prob_name], {self.input_name: X})[0]
@@ -336,7 +359,7 @@ class Classifier:
         self._booster = booster.copy()
         self._booster.set_param({"nthread": 1})
         self._row_shape = (self.n_features,)
-        self._fast: _CompiledRunner | _OnnxRunner | None = None
+        self._runner: _XGBoostRunner | _CompiledRunner | _OnnxRunner = _XGBoostRunner(self._booster)
         self.fallback_reason: str | None = None
         self.max_verify_error: float | None = None
         self.backend = "xgboost"
@@ -351,7 +374,7 @@ class Classifier:
                 reasons.append(f"onnx: {why}")
                 continue
             try:
-                self._fast = self._verified(build())
+                self._runner = self._verified(build())
                 self.backend = name
                 break
             except Exception as e:  # noqa: BLE001 - any converter/compiler/runtime failure means "not this one"
@@ -368,12 +391,7 @@ class Classifier:
             log.info("classifier for %s: %s backend%s", self.source, self.backend,
                      "" if self.max_verify_error is None else
                      f" (max |p - p_xgboost| {self.max_verify_error:.2g} on {_N_PROBE} probe rows)")
-        if self.backend == "xgboost":
-            self._one = lambda x: self._booster.inplace_predict(np.asarray(x, np.float32).reshape(1, -1))[0].tolist()
-        elif self.backend == "onnx":
-            self._one = lambda x: self._fast.one(x).tolist()
-        else:
-            self._one = self._fast.one_list
+        self._one = self._runner.one_list
 
     def _build_compiled(self) -> _CompiledRunner:
         return _CompiledRunner(self._booster, self.n_features, self.n_classes)
@@ -406,17 +424,13 @@ class Classifier:
         if x.ndim == 1:
             if x.shape != self._row_shape:
                 raise ValueError(f"expected a row of {self.n_features} features, got shape {x.shape}")
-            if self._fast is not None:
-                return self._fast.one(x)
-            return self._booster.inplace_predict(x.reshape(1, -1))[0]
+            return self._runner.one(x)
         if x.ndim == 2:
             if x.shape[1] != self.n_features:
                 raise ValueError(f"expected (k, {self.n_features}) features, got shape {x.shape}")
             if x.shape[0] == 0:
                 return np.empty((0, self.n_classes), np.float32)
-            if self._fast is not None:
-                return self._fast.batch(x)
-            return self._booster.inplace_predict(x)
+            return self._runner.batch(x)
         raise ValueError(f"expected shape ({self.n_features},) or (k, {self.n_features}), got {x.shape}")
 
     def predict_state(self, x) -> int | np.ndarray:

@@ -104,7 +104,7 @@ def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple
     fast = [("compiled", compiled_clf)]
     if onnx_available():
         onnx_clf = Classifier(booster, backend="onnx")
-        runner = onnx_clf._fast
+        runner = onnx_clf._runner
         sess, in_name, prob_name = runner.session, runner.input_name, runner.prob_name
         buf = np.zeros((1, N_FEATURES), np.float32)
 

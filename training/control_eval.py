@@ -200,7 +200,7 @@ def main(args) -> int:
                block=args.block, warmup=args.warmup, progress=not args.quiet, jobs=args.jobs)
     adverse0 = str(config.plant_params()["control"].get("adverse", "power"))
     adverse_modes = list(dict.fromkeys(x.strip() for x in getattr(args, "adverse_modes", "").split(",") if x.strip()))
-    from plant_sim.plant import ADVERSE_MODES
+    from plant_sim.control import ADVERSE_MODES
     bad = [a for a in adverse_modes if a not in ADVERSE_MODES]
     if bad:
         raise ValueError(f"unknown adverse modes {bad}; choose from {', '.join(ADVERSE_MODES)}")
@@ -219,7 +219,7 @@ def main(args) -> int:
     summary = summarise(results)
     models = {}
     if any(s in CLASSIFIER_STRATEGIES for s in strategies):
-        from monitor.model_file import shipped_name
+        from chain.model_file import shipped_name
         for k, v in enumerate(variants):
             models[v] = {"states": config.shown(config.model_path(args.model if k == 0 and args.model else
                                                                   shipped_name("states", v))),

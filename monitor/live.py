@@ -169,6 +169,7 @@ def run(a, prep: Prepared | None = None) -> dict:
     next_sec = time.monotonic()
     if isinstance(heartbeat, Heartbeat):
         heartbeat.start()
+    loop_stall, loop_stalls, last_pass = float(mcfg["loop_stall"]), [], time.monotonic()
     next_allow = 0.0
     status_every = float(mcfg["status_every"])
     next_status, status_t, status_n = t_start + status_every, t_start, 0
@@ -252,6 +253,13 @@ def run(a, prep: Prepared | None = None) -> dict:
                 if key in index:
                     mons[index[key][1]].guard.plant_token(came, time.monotonic_ns(), psid)
             heartbeat.loop_alive()   # the heartbeat is sent while this loop keeps coming round
+            t_pass = time.monotonic()
+            if t_pass - last_pass > loop_stall:   # its heartbeat was withheld meanwhile: say so
+                loop_stalls.append(t_pass - last_pass)
+                if len(loop_stalls) <= 20:
+                    log.warning("processing loop stalled %.2f s (more than loop_stall %.2f s): heartbeat withheld "
+                                "meanwhile", t_pass - last_pass, loop_stall)
+            last_pass = t_pass
             if now >= next_allow:    # contested or blind: no heartbeat for that thruster, so its drive falls back
                 next_allow = now + hb_period / 2
                 ns = time.monotonic_ns()
@@ -289,6 +297,7 @@ def run(a, prep: Prepared | None = None) -> dict:
             m.flush_log()
         summary = summarize(final=True)
         summary["heartbeats_withheld"] = heartbeat.withheld
+        summary["loop_stalls_s"] = [round(x, 3) for x in loop_stalls[:100]]
         for t in tokens:
             t.undeclare()
         for s in subs:

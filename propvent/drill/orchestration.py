@@ -30,6 +30,8 @@ class Drill(Outages):
         self.names = wire.thruster_names(rt["topics"]["thruster"], a.thrusters)
         self.out = Path(a.out)
         self.out.mkdir(parents=True, exist_ok=True)
+        for role in ("router", "plant", "monitor"):      # this run's logs only (each restart appends to them)
+            (self.out / f"{role}.log").write_text("")
         self.work = Path(tempfile.mkdtemp(prefix="propvent-drill-"))
         # one per-monitor identity, bound to the thrusters the drill's monitor serves (issue 20 item 1)
         self.creds = net.make_credentials(self.work / "credentials", monitors=[self.names], vessel=self.vessel,
@@ -353,6 +355,9 @@ class Drill(Outages):
         self._start("plant")
         if self._wait_states(0.0, timeout=120) is None:
             raise RuntimeError(f"the monitor's states never flowed; see {self.out}/monitor.log and sim.log")
+        end = time.monotonic() + 10                # the states may flow a beat before the first heartbeat is seen
+        while not self.watch.hb_first and time.monotonic() < end:
+            time.sleep(0.01)
         if self.watch.hb_first:
             self.monitor_cold_start_s = min(self.watch.hb_first.values()) - t_cold
         self.t0 = time.monotonic()

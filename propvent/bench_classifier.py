@@ -27,13 +27,13 @@ per exact backend, and prints the per-stage cost per sample: the call in its rea
 --rows-vs-block times the model's compiled classifier on one row (`predict_proba_one`) against one
 call per block of 10 / 40 / 400 rows (`predict_proba`), in us per row.
 
---blocks runs the monitor's own objects on real plant streams (plant_sim.plant.Plant, K conditions):
-`PipelineBank.update_block` on (K, n) blocks, one `Classifier.predict_proba` call per block on the
-(K n, F) matrix with argmax, and the strategies per sample on plain floats, and prints us per
+--blocks runs the monitor's one detection loop on real plant streams (plant_sim.plant.Plant, K
+conditions): chain/detector.py `step_block` over K Detectors on (K, n) blocks (the pipeline bank, one
+classifier call per block, the strategies per sample), as the live monitor calls it, and prints us per
 sample per stage for every K and n (wall clock; "cpu": the thread's CPU time over the same loop, which
 a loaded machine does not inflate; no Zenoh, no decoding; --gap-ms g sleeps g x n ms between blocks,
 the pace of samples arriving at 1 kHz). The K = 1, n = 1 row is also timed on the per-sample path
-(`FeaturePipeline.update`, `predict_proba_one`).
+(each Detector's `one` and `decide`).
 """
 from __future__ import annotations
 
@@ -179,12 +179,15 @@ def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0, sett
 
 def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sample: bool = False,
            strategy: str = "predict") -> dict:
-    """us per sample per stage of the monitor's block path (or, per_sample=True, its per-sample path)
-    for K thrusters in blocks of n samples. strategy "horizon": with the shipped trigger model of the
-    model's feature set, as the live monitor builds it."""
+    """us per sample per stage of the monitor's one detection loop (chain/detector.py: `step_block` on
+    (K, n) blocks, or per_sample=True each Detector's `one` and `decide`) for K thrusters in blocks of n
+    samples: the same objects and calls the live monitor makes, without Zenoh or decoding. strategy
+    "horizon": with the shipped trigger model of the model's feature set, as the live monitor builds it.
+    "strategy" is the loop's time less the pipeline's and the classifier's (the decisions and the
+    loop's own Python)."""
+    from chain.detector import Detector, step_block
     from chain.model_file import check_trigger, load_model, settings_for, shipped_name
-    from chain.pipeline import FeaturePipeline, PipelineBank
-    from chain.strategy import make_strategy
+    from chain.pipeline import PipelineBank
 
     booster, manifest, _ = load_model(model)       # checked against, and run with, the model's own feature set
     settings = settings_for(manifest)
@@ -194,16 +197,14 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     if strategy == "horizon":
         trig, thr, _ = check_trigger(shipped_name("horizon", settings.variant), settings)
         trigger = (Classifier(trig, backend="compiled"), thr)
-    strategies = [make_strategy(strategy, settings=settings, trigger=trigger) for _ in range(K)]
+    bank = PipelineBank(settings, K)
+    stage = {"features": 0, "classifier": 0}
+    dets = [Detector(strategy, settings, clf, trigger, bank, k, stage_ns=stage) for k in range(K)]
     ns = dict.fromkeys(("features", "classifier", "strategy"), 0)
     clock = time.perf_counter_ns
     ts = t_sim[0].tolist()
-    nf = len(settings.feature_names)
     if per_sample:
-        pipes = [FeaturePipeline(settings) for _ in range(K)]
         ia, sp, md = i_abc.tolist(), speed.tolist(), mode.tolist()
-    else:
-        bank = PipelineBank(settings, K)
     cpu0 = None          # this thread's CPU time from the first timed block (a loaded machine's preemption
                          # inflates the wall-clock stages, not this)
     gc_was_enabled = gc.isenabled()
@@ -213,39 +214,21 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
             timed = a >= warmup
             if timed and cpu0 is None:
                 cpu0 = time.thread_time_ns()
+            f0, c0 = stage["features"], stage["classifier"]
+            t0 = clock()
             if per_sample:
                 for j in range(a, a + n):
-                    for k in range(K):
-                        t0 = clock()
-                        f = pipes[k].update(ia[k][j], sp[k][j], md[k][j])
-                        t1 = clock()
-                        p = clf.predict_proba_one(f)
-                        st = p.index(max(p)) + 1
-                        t2 = clock()
-                        strategies[k].update(ts[j], st, f)
-                        t3 = clock()
-                        if timed:
-                            ns["features"] += t1 - t0
-                            ns["classifier"] += t2 - t1
-                            ns["strategy"] += t3 - t2
+                    for k, d in enumerate(dets):
+                        FS, _, PS = d.one(ia[k][j], sp[k][j], md[k][j])
+                        d.decide([ts[j]], FS, PS)
             else:
-                t0 = clock()
-                F = bank.update_block(i_abc[:, a:a + n], speed[:, a:a + n], mode[:, a:a + n])
-                t1 = clock()
-                states = (clf.predict_proba(F.reshape(K * n, nf)).argmax(axis=1) + 1).tolist()
-                t2 = clock()
-                rows = F.reshape(K * n, nf).tolist()
-                i = 0
-                for k in range(K):
-                    s = strategies[k]
-                    for j in range(a, a + n):
-                        s.update(ts[j], states[i], rows[i])
-                        i += 1
-                t3 = clock()
-                if timed:
-                    ns["features"] += t1 - t0
-                    ns["classifier"] += t2 - t1
-                    ns["strategy"] += t3 - t2
+                step_block(dets, ts[a:a + n], i_abc[:, a:a + n], speed[:, a:a + n], mode[:, a:a + n])
+            t3 = clock()
+            if timed:
+                df, dc = stage["features"] - f0, stage["classifier"] - c0
+                ns["features"] += df
+                ns["classifier"] += dc
+                ns["strategy"] += t3 - t0 - df - dc
             if gap_s:
                 time.sleep(gap_s * n)
     finally:

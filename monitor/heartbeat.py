@@ -5,8 +5,8 @@ for each thruster (no heartbeat for a contested or blind stream, so its drive fa
 sent only while the last `loop_alive()` is younger than `[monitor] loop_stall`. A hung loop stops the
 heartbeat after loop_stall; a killed or frozen monitor stops it at once.
 
-Two senders with that one rule:
-- `HeartbeatProcess` (the monitor connects to a router, as deployed): a small forked process with a
+One loop (`Heartbeat._beat`), run in one of two places:
+- a forked sender (the monitor connects to a router, as deployed): a small process with a
   Zenoh session of its own (the monitor's credentials), reading the loop's mark from shared memory.
   It needs no interpreter lock of the monitor's, so a processing thread that the scheduler
   deschedules while it holds the lock cannot delay a beat (issue 20 item 4, the loaded host; the
@@ -14,8 +14,8 @@ Two senders with that one rule:
   `python -m propvent.bench_heartbeat` measures both). It dies with the monitor
   (PR_SET_PDEATHSIG), beats no more while the monitor is stopped (SIGSTOP: /proc), and ends when
   the monitor closes its pipe.
-- `Heartbeat`, a thread (the monitor listens as a peer and the plant connects to it: a second
-  session would need a router to reach the plant).
+- a thread of the monitor (it listens as a peer and the plant connects to it: a second session
+  would need a router to reach the plant).
 """
 from __future__ import annotations
 
@@ -36,68 +36,10 @@ _LOOP, _WITHHELD, _FLAGS = 0, 8, 16          # shared memory: loop mark (ns), be
 
 
 class Heartbeat:
-    """The heartbeat from a thread of the monitor's own process (see the module's text)."""
-
-    def __init__(self, sid: int, period_s: float, loop_stall_s: float, session):
-        self.sid, self.period, self.stall_ns = sid, float(period_s), int(float(loop_stall_s) * 1e9)
-        self.session = session
-        self.pubs: list = []
-        self.ok: list[bool] = []
-        self.loop_ns = time.monotonic_ns()
-        self.seq = 0
-        self.withheld = 0          # beats not sent because the loop had stalled
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="heartbeat", daemon=True)
-
-    def add(self, key: str) -> None:
-        """One more thruster's heartbeat key (row k = the order of the calls); allowed until told otherwise."""
-        self.pubs.append(net.publisher(self.session, key, "heartbeat"))
-        self.ok.append(True)
-
-    def allow(self, k: int, ok: bool) -> None:
-        self.ok[k] = bool(ok)
-
-    def loop_alive(self) -> None:
-        self.loop_ns = time.monotonic_ns()
-
-    def alive(self) -> bool:
-        return True
-
-    def start(self) -> "Heartbeat":
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=1.0)
-
-    def beat(self) -> None:
-        if time.monotonic_ns() - self.loop_ns > self.stall_ns:
-            self.withheld += 1
-            return
-        self.seq += 1
-        hb = wire.heartbeat(self.sid, self.seq)
-        for p, ok in zip(list(self.pubs), list(self.ok)):
-            if ok:
-                p.put(hb)
-
-    def _run(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            try:
-                self.beat()
-            except Exception as e:   # a closed session at shutdown; never a reason to die loudly
-                if not self._stop.is_set():
-                    log.warning("heartbeat: %r", e)
-            next_t = max(next_t + self.period, time.monotonic() - self.period)
-            self._stop.wait(max(0.0, next_t - time.monotonic()))
-
-
-class HeartbeatProcess:
-    """The heartbeat from a forked process of its own (see the module's text). Create it before the
-    monitor opens its Zenoh session (a process forked after that would inherit a runtime without its
-    threads); `start()` forks it."""
+    """The monitor's heartbeat (see the module's text). `start()` forks a sender with its own session
+    (zenoh_config, connect): call it before the monitor opens its Zenoh session (a process forked after
+    that would inherit a runtime without its threads); `start(session)` sends from a thread on that
+    session. Either way the beats read the same shared state and keys come through a pipe: one loop."""
 
     def __init__(self, sid: int, period_s: float, loop_stall_s: float, capacity: int,
                  zenoh_config=None, connect=None, retry_s: float = 30.0):
@@ -105,30 +47,36 @@ class HeartbeatProcess:
         self.capacity = int(capacity)
         self.zenoh_config, self.connect, self.retry_s = zenoh_config, connect, float(retry_s)
         self.shm = mmap.mmap(-1, _FLAGS + self.capacity)
+        struct.pack_into("q", self.shm, _LOOP, 0)     # no beat before the loop's first pass
         self.n = 0
         self.pid = 0
-        self._w = -1
-        struct.pack_into("q", self.shm, _LOOP, 0)     # no beat before the loop's first pass
+        self._thread: threading.Thread | None = None
+        self._r, self._w = os.pipe()
 
     # --- the monitor's side ---------------------------------------------------------------------------
-    def start(self) -> "HeartbeatProcess":
-        r, w = os.pipe()
+    def start(self, session=None) -> "Heartbeat":
+        if session is not None:
+            self._thread = threading.Thread(target=self._beat, args=(session, None), name="heartbeat", daemon=True)
+            self._thread.start()
+            return self
         parent = os.getpid()
         pid = os.fork()
         if pid == 0:
             code = 1
             try:
-                os.close(w)
-                code = self._serve(r, parent)
+                os.close(self._w)
+                code = self._serve(parent)
             except BaseException:                      # noqa: BLE001 - logged; the monitor notices and stops
                 log.exception("heartbeat sender failed")
             finally:
                 os._exit(code)
-        os.close(r)
-        self.pid, self._w = pid, w
+        os.close(self._r)
+        self._r = -1
+        self.pid = pid
         return self
 
     def add(self, key: str) -> None:
+        """One more thruster's heartbeat key (row k = the order of the calls); allowed until told otherwise."""
         if self.n >= self.capacity:
             raise ValueError(f"heartbeat sender: at most {self.capacity} thrusters")
         self.shm[_FLAGS + self.n] = 1
@@ -143,10 +91,13 @@ class HeartbeatProcess:
 
     @property
     def withheld(self) -> int:
+        """Beats not sent because the loop had stalled (or the monitor was stopped)."""
         return struct.unpack_from("q", self.shm, _WITHHELD)[0]
 
     def alive(self) -> bool:
-        """False once the sender has exited (the monitor then stops: its drives would fall back anyway)."""
+        """False once the sender has ended (the monitor then stops: its drives would fall back anyway)."""
+        if self._thread is not None:
+            return self._thread.is_alive()
         if not self.pid:
             return False
         try:
@@ -156,8 +107,16 @@ class HeartbeatProcess:
 
     def stop(self) -> None:
         if self._w >= 0:
-            os.close(self._w)          # EOF: the sender closes its session and exits
+            os.close(self._w)          # EOF: the sender ends (a process closes its session first)
             self._w = -1
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+            if self._thread.is_alive():
+                self._r = -1                         # still reading it: left open
+            self._thread = None
+        if not self.pid and self._r >= 0:            # a thread that has ended, or never started
+            os.close(self._r)
+            self._r = -1
         if self.pid:
             end = time.monotonic() + 2.0
             while time.monotonic() < end and self.alive():
@@ -168,45 +127,51 @@ class HeartbeatProcess:
             self.pid = 0
 
     # --- the sender's side ----------------------------------------------------------------------------
-    def _serve(self, r: int, parent: int) -> int:
+    def _serve(self, parent: int) -> int:
+        """The forked sender: its own session, then the beats until the monitor closes the pipe."""
         die_with_parent()
         signal.signal(signal.SIGINT, signal.SIG_IGN)     # the monitor ends it (a shell's ^C reaches both)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if os.getppid() != parent:
             return 1
-        os.set_blocking(r, False)
         try:                # the monitor's own session says what it waits for, and why it failed
             session = net.open_session(self.zenoh_config, None, self.connect, retry_s=self.retry_s, say=lambda _: None)
         except ConnectionError:
             return 1
-        pubs, buf, seq, withheld = [], b"", 0, 0
         try:
-            next_t = time.monotonic()
-            while True:
-                try:
-                    data = os.read(r, 65536)
-                    if not data:
-                        return 0                         # the monitor closed the pipe: stopped
-                    buf += data
-                    *keys, buf = buf.split(b"\n")
-                    pubs += [net.publisher(session, k.decode(), "heartbeat") for k in keys]
-                except BlockingIOError:
-                    pass
-                if os.getppid() != parent:
-                    return 1
-                ns, mark = time.monotonic_ns(), struct.unpack_from("q", self.shm, _LOOP)[0]
-                if mark == 0:
-                    pass                                 # the loop has not started yet
-                elif ns - mark > self.stall_ns or process_stopped(parent):
-                    withheld += 1
-                    struct.pack_into("q", self.shm, _WITHHELD, withheld)
-                else:
-                    seq += 1
-                    hb = wire.heartbeat(self.sid, seq)
-                    for k, p in enumerate(pubs):
-                        if self.shm[_FLAGS + k]:
-                            p.put(hb)
-                next_t = max(next_t + self.period, time.monotonic() - self.period)
-                time.sleep(max(0.0, next_t - time.monotonic()))
+            return self._beat(session, parent)
         finally:
             session.close()
+
+    def _beat(self, session, parent: int | None) -> int:
+        """Beat every period while the loop's mark is fresh (and, in a forked sender, the monitor
+        `parent` runs); new keys from the pipe; 0 when the pipe closes, 1 when the parent is gone."""
+        os.set_blocking(self._r, False)
+        pubs, buf, seq, withheld = [], b"", 0, 0
+        next_t = time.monotonic()
+        while True:
+            try:
+                data = os.read(self._r, 65536)
+                if not data:
+                    return 0                             # the monitor closed the pipe: stopped
+                buf += data
+                *keys, buf = buf.split(b"\n")
+                pubs += [net.publisher(session, k.decode(), "heartbeat") for k in keys]
+            except BlockingIOError:
+                pass
+            if parent is not None and os.getppid() != parent:
+                return 1
+            ns, mark = time.monotonic_ns(), struct.unpack_from("q", self.shm, _LOOP)[0]
+            if mark == 0:
+                pass                                     # the loop has not started yet
+            elif ns - mark > self.stall_ns or (parent is not None and process_stopped(parent)):
+                withheld += 1
+                struct.pack_into("q", self.shm, _WITHHELD, withheld)
+            else:
+                seq += 1
+                hb = wire.heartbeat(self.sid, seq)
+                for k, p in enumerate(pubs):
+                    if self.shm[_FLAGS + k]:
+                        p.put(hb)
+            next_t = max(next_t + self.period, time.monotonic() - self.period)
+            time.sleep(max(0.0, next_t - time.monotonic()))

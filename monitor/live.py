@@ -33,7 +33,7 @@ from core import config, net, wire
 from core.realtime import rss_mb
 from core.series import Histogram
 from monitor.chains import Prepared, chain_text
-from monitor.heartbeat import Heartbeat, HeartbeatProcess
+from monitor.heartbeat import Heartbeat
 from monitor.inbox import INBOXES, handle_items
 from monitor.live_summary import human_summary, make_recorder, recording_properties, status_line, summaries_of
 from monitor.stream_guard import BAD, FloodBudget  # noqa: F401 - BAD and ring_write: imported from here by tests
@@ -63,18 +63,19 @@ def run(a, prep: Prepared | None = None) -> dict:
     settings, model_path = main_chain.settings, main_chain.model_path
     classifier, trigger, bank = main_chain.classifier, main_chain.trigger, main_chain.bank
     sid = wire.new_id()
-    hb_period = 1.0 / float(wd["heartbeat_rate"])
+    hb_period, loop_stall = 1.0 / float(wd["heartbeat_rate"]), float(mcfg["loop_stall"])
     # through a router (as deployed): the heartbeat from a process of its own, forked before this one's
     # session exists; listening as a peer: from a thread (monitor/heartbeat.py says why)
-    heartbeat = (HeartbeatProcess(sid, hb_period, float(mcfg["loop_stall"]), capacity, a.zenoh_config, a.connect,
-                                  retry_s=rt["zenoh"]["connect_retry"]).start() if a.connect and not a.listen else None)
+    heartbeat = Heartbeat(sid, hb_period, loop_stall, capacity, zenoh_config=a.zenoh_config, connect=a.connect,
+                          retry_s=rt["zenoh"]["connect_retry"])
+    own_sender = bool(a.connect and not a.listen)
+    if own_sender:
+        heartbeat.start()
     try:
         session = net.open_session(a.zenoh_config, a.listen, a.connect, retry_s=rt["zenoh"]["connect_retry"])
     except BaseException:
-        if heartbeat is not None:
-            heartbeat.stop()
+        heartbeat.stop()
         raise
-    heartbeat = heartbeat or Heartbeat(sid, hb_period, float(mcfg["loop_stall"]), session)
     log_every = getattr(a, "rerun_decimate", None)     # None: the configured recording_decimate
     mons: list[Monitor] = []
     index: dict = {}             # motor / truth key -> (kind, thruster)
@@ -167,9 +168,9 @@ def run(a, prep: Prepared | None = None) -> dict:
     cpu0 = time.process_time()
     last_data = None
     next_sec = time.monotonic()
-    if isinstance(heartbeat, Heartbeat):
-        heartbeat.start()
-    loop_stall, loop_stalls, last_pass = float(mcfg["loop_stall"]), [], time.monotonic()
+    if not own_sender:
+        heartbeat.start(session)
+    loop_stalls, last_pass = [], time.monotonic()
     next_allow = 0.0
     status_every = float(mcfg["status_every"])
     next_status, status_t, status_n = t_start + status_every, t_start, 0

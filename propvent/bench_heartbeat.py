@@ -7,8 +7,8 @@ for `--duration` s, once per variant:
 - express-thread: express heartbeats (the kind before this fix) from a thread, beside a main thread
   that keeps the interpreter lock busy the way the monitor's loop does;
 - batched-thread: the product's heartbeat kind (core.net.publisher "heartbeat") from that thread;
-- batched-process: the product's kind from a process that does nothing else (monitor/heartbeat.py's
-  HeartbeatProcess).
+- batched-process: the product's kind from a process that does nothing else (as monitor/heartbeat.py's
+  forked sender).
 
 Prints, per variant and key, heartbeats received of sent and gaps longer than `heartbeat_timeout`
 (the drive's fallback), and the longest gap; --json FILE writes them. Timing on a shared machine is

@@ -233,9 +233,9 @@ def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
     back (the drill's slow-subscriber fail-safes, issue 20 item 4). Batched, not express: an express
     message takes a whole batch, a link's queue holds 2 batches per priority and a message that waits
     1 ms for room is dropped (Zenoh 1.10 defaults, transport/link/tx/queue), so of the K heartbeats of
-    one beat the 3rd and later were lost whenever the sending thread was not scheduled within 1 ms: on
-    a loaded host 16 % of pod3's and pod4's heartbeats, 21 gaps over 150 ms a minute each, against 0
-    lost batched (`python -m propvent.bench_heartbeat`, docs/results.md "The loaded host"); "telemetry" (the monitor's state): dropped when the link is
+    one beat the 3rd and later were lost whenever the sending thread was not scheduled within 1 ms: under
+    two busy loops 2-3 % of pod3's and pod4's heartbeats, none of pod1's and pod2's, and none batched
+    (`python -m propvent.bench_heartbeat`, docs/results.md "The loaded host"); "telemetry" (the monitor's state): dropped when the link is
     congested, so a subscriber that stops reading can never stall the monitor's loop and silence its
     heartbeat (measured: a state subscriber paused ~1 s by its own garbage collector blocked the
     monitor's puts that long and the plant fell back)."""

@@ -6,9 +6,9 @@ for `--duration` s, once per variant:
 
 - express-thread: express heartbeats (the kind before this fix) from a thread, beside a main thread
   that keeps the interpreter lock busy the way the monitor's loop does;
-- batched-thread: the product's heartbeat kind (core.net.publisher "heartbeat") from that thread;
-- batched-process: the product's kind from a process that does nothing else (as monitor/heartbeat.py's
-  forked sender).
+- batched-thread: the product's sender (monitor/heartbeat.py `Heartbeat.start(session)`, the kind
+  core.net.publisher "heartbeat") as a thread beside that main thread, which marks it alive;
+- batched-process: the product's forked sender (`Heartbeat.start()`) beside that main thread.
 
 Prints, per variant and key, heartbeats received of sent and gaps longer than `heartbeat_timeout`
 (the drive's fallback), and the longest gap; --json FILE writes them. Timing on a shared machine is
@@ -26,43 +26,61 @@ import time
 import numpy as np
 import zenoh
 
-from core import config, net
+from core import config, net, wire
+from monitor.heartbeat import Heartbeat
 
 VARIANTS = ("express-thread", "batched-thread", "batched-process")
 
 
-def _send(ep: str, variant: str, k: int, period: float, duration: float) -> None:
-    s = net.open_session(connect=ep)
+def _busy(end: float, mark=None) -> None:
+    """The monitor's loop until `end`: short numpy calls and Python between them, holding the interpreter
+    lock most of the time; `mark` (the heartbeat's loop_alive) called every pass."""
+    x = np.zeros(400)
+    while time.monotonic() < end:
+        for _ in range(200):
+            x = np.sin(x) + 1.0
+        if mark is not None:
+            mark()
+
+
+def _send(ep: str, variant: str, k: int, period: float, loop_stall: float, duration: float) -> None:
     keys = [f"hb/pod{j + 1}" for j in range(k)]
-    if variant.startswith("express"):
+    end = time.monotonic() + duration
+    if variant == "express-thread":     # the kind before issue 20 item 4, which the product no longer has
+        s = net.open_session(connect=ep)
         pubs = [s.declare_publisher(key, priority=zenoh.Priority.REAL_TIME,
                                     congestion_control=zenoh.CongestionControl.DROP, express=True) for key in keys]
-    else:
-        pubs = [net.publisher(s, key, "heartbeat") for key in keys]
-    stop = threading.Event()
+        stop = threading.Event()
 
-    def beat():
-        t, seq = time.monotonic(), 0
-        while not stop.is_set():
-            seq += 1
-            for p in pubs:
-                p.put(str(seq))
-            t += period
-            stop.wait(max(0.0, t - time.monotonic()))
-
-    if variant.endswith("thread"):
+        def beat():
+            t, seq = time.monotonic(), 0
+            while not stop.is_set():
+                seq += 1
+                for p in pubs:
+                    p.put(wire.heartbeat(1, seq))
+                t += period
+                stop.wait(max(0.0, t - time.monotonic()))
         th = threading.Thread(target=beat, daemon=True)
         th.start()
-        end, x = time.monotonic() + duration, np.zeros(400)
-        while time.monotonic() < end:         # the monitor's loop: short numpy calls and Python between them
-            for _ in range(200):
-                x = np.sin(x) + 1.0
+        _busy(end)
         stop.set()
         th.join()
+        s.close()
+        return
+    # the product's sender (monitor/heartbeat.py), forked before this process's session as the monitor does it
+    hb = Heartbeat(wire.new_id(), period, loop_stall, k, connect=ep)
+    s = None
+    if variant == "batched-process":
+        hb.start()
     else:
-        threading.Timer(duration, stop.set).start()
-        beat()
-    s.close()
+        s = net.open_session(connect=ep)
+        hb.start(s)
+    for key in keys:
+        hb.add(key)
+    _busy(end, hb.loop_alive)
+    hb.stop()
+    if s is not None:
+        s.close()
 
 
 def _receive(ep: str, seconds: float, timeout: float) -> dict:
@@ -94,7 +112,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ep", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--variant", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    wd = config.load("runtime.toml")["watchdog"]
+    rt = config.load("runtime.toml")
+    wd = rt["watchdog"]
     period, timeout = 1.0 / float(wd["heartbeat_rate"]), float(wd["heartbeat_timeout"])
     me = [sys.executable, "-m", "propvent.bench_heartbeat"]
     if a.role == "router":
@@ -103,7 +122,7 @@ def main(argv=None) -> int:
         r.close()
         return 0
     if a.role == "send":
-        _send(a.ep, a.variant, a.thrusters, period, a.duration)
+        _send(a.ep, a.variant, a.thrusters, period, float(rt["monitor"]["loop_stall"]), a.duration)
         return 0
     ep = net.check_loopback(f"tcp/127.0.0.1:{net.free_port()}")
     total = len(VARIANTS) * (a.duration + 4) + 10

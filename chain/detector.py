@@ -27,7 +27,7 @@ from typing import NamedTuple
 import numpy as np
 
 from core.constants import WARMING
-from chain.pipeline import PipelineBank, PipelineSettings
+from chain.pipeline import NO_MRU, PipelineBank, PipelineSettings
 from chain.strategy import make_strategy
 
 STAGES = ("features", "classifier")     # what the detector times itself (into its stage_ns)
@@ -82,10 +82,10 @@ class Detector:
         """Samples were lost: the strategy warms up again from the next decided sample (the filters go on)."""
         self._restart = True
 
-    def one(self, i_abc, speed_rpm: float, mode, acc_z: float = 0.0):
+    def one(self, i_abc, speed_rpm: float, mode, mru=NO_MRU):
         """One sample on the per-sample path -> ([features], [raw RMS], [probabilities] or None), lists of one."""
         ta = time.perf_counter_ns()
-        FS = [self.bank.update(self.row, i_abc, speed_rpm, mode, acc_z)]
+        FS = [self.bank.update(self.row, i_abc, speed_rpm, mode, mru)]
         RMS = (self.bank.last_value("i_rms_raw"),)
         tb = time.perf_counter_ns()
         PS = [self.classifier.predict_proba_one(FS[0])] if self.classifier is not None else None
@@ -117,16 +117,16 @@ class Detector:
         return states, modes
 
 
-def features_block(dets: list, i_abc, speed_rpm, mode, acc_z=None, extra=(), classify: bool = True):
+def features_block(dets: list, i_abc, speed_rpm, mode, mru=None, extra=(), classify: bool = True):
     """n samples each of the detectors `dets` (distinct rows of one bank, one classifier) as one block:
-    i_abc (g, n, 3) [A], speed_rpm (g, n) [rpm], mode (g, n), acc_z (g, n) or None -> (F (g, n, F +
+    i_abc (g, n, 3) [A], speed_rpm (g, n) [rpm], mode (g, n), mru (g, n, 2) or None -> (F (g, n, F +
     len(extra)) features then the `extra` signals, P (g, n, C) probabilities of the features or None).
     The block's time is shared out equally among the detectors."""
     ta = time.perf_counter_ns()
     first = dets[0]
     rows = [d.row for d in dets]
     F = first.bank.update_block(i_abc, speed_rpm, mode, rows=None if rows == list(range(first.bank.K)) else rows,
-                                extra=extra, acc_z=acc_z)
+                                extra=extra, mru=mru)
     tb = time.perf_counter_ns()
     P = None
     g, n, nf = F.shape
@@ -140,13 +140,13 @@ def features_block(dets: list, i_abc, speed_rpm, mode, acc_z=None, extra=(), cla
     return F, P
 
 
-def step_block(dets: list, ts, i_abc=None, speed_rpm=None, mode=None, acc_z=None, states=None) -> Step:
+def step_block(dets: list, ts, i_abc=None, speed_rpm=None, mode=None, mru=None, states=None) -> Step:
     """One block of n samples of the detectors `dets` (one bank, one classifier, one time base ts of n
     times [s]): `features_block`, then each detector's `decide`. states (g lists of n): the states to
     act on instead of the classifier's (the oracle; its detectors have no bank: no samples needed)."""
     F = P = None
     if dets[0].bank is not None:
-        F, P = features_block(dets, i_abc, speed_rpm, mode, acc_z)
+        F, P = features_block(dets, i_abc, speed_rpm, mode, mru)
     if states is None and P is not None:
         states = (P.argmax(axis=2) + 1).tolist()
     FS = F.tolist() if F is not None else None

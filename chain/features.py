@@ -372,12 +372,24 @@ def forecast_names(horizons) -> list[str]:
 
 
 def forecast_inputs(fc: dict) -> list[str]:
-    """The forecaster's inputs: each signal now, then its lags (signal-major), as the Lags stage names them."""
-    lags = forecast_lags(fc)
-    return list(fc["signals"]) + [f"fc_{s}_lag{lag:g}" for s in fc["signals"] for lag in lags]
+    """The forecaster's inputs: each drive signal now, then its lags (signal-major), as the Lags stage
+    names them; then the same for the MRU's signals over their own lags (the MRU variants)."""
+    out = []
+    for signals, lags in forecast_lag_sets(fc):
+        out += list(signals) + [f"fc_{s}_lag{lag:g}" for s in signals for lag in lags]
+    return out
 
 
-def forecast_lags(fc: dict) -> list[float]:
+def forecast_lag_sets(fc: dict) -> list[tuple[list, list]]:
+    """(signals, their lags [s]) of the forecaster's lag stacks: the drive's signals at step, 2 step, ...,
+    history; with the MRU, its channels at mru_step, ..., mru_history."""
+    out = [(list(fc["signals"]), _lags(fc["history"], fc["step"]))]
+    if fc.get("mru_signals"):
+        out.append((list(fc["mru_signals"]), _lags(fc["mru_history"], fc["mru_step"])))
+    return out
+
+
+def _lags(history, step) -> list[float]:
     """step, 2 step, ..., history [s]."""
-    n = int(round(float(fc["history"]) / float(fc["step"])))
-    return [round((i + 1) * float(fc["step"]), 6) for i in range(n)]
+    n = int(round(float(history) / float(step)))
+    return [round((i + 1) * float(step), 6) for i in range(n)]

@@ -39,6 +39,7 @@ from chain.stages import ControlMode, RollingRMS, Stage, SteadyKalman
 # update_block runs blocks of at most this many samples (m x n) through the per-sample path, which is
 # cheaper than the ~25 us fixed cost of the array path at that size (measured on this VM)
 SMALL_BLOCK = 12
+NO_MRU = (0.0, 0.0)       # a sample without the MRU's channels (acc_z_stern, pitch_rate): only MRU variants read them
 
 
 def build_stages(settings: PipelineSettings, K: int) -> list[Stage]:
@@ -63,8 +64,8 @@ def build_stages(settings: PipelineSettings, K: int) -> list[Stage]:
                    ft.Slope(K, "h_hat", h["slope_lag"])]
     if s.forecast:
         fc = s.forecast
-        stages += [ft.Lags(K, fc["signals"], ft.forecast_lags(fc), s.sample_rate, prefix="fc_"),
-                   ft.Forecast(K, ft.forecast_inputs(fc), fc["horizons"], s.forecaster)]
+        stages += [ft.Lags(K, sig, lags, s.sample_rate, prefix="fc_") for sig, lags in ft.forecast_lag_sets(fc)]
+        stages.append(ft.Forecast(K, ft.forecast_inputs(fc), fc["horizons"], s.forecaster))
     need = set(s.feature_names)
     kept = []
     for st in reversed(stages):
@@ -133,9 +134,9 @@ class PipelineBank:
         costs ~2 us more per sample than the stages themselves). Generated once per bank; the source is
         kept in ``_update_source``."""
         names = [f"s{i}" for i in range(len(self.names))]
-        env = {"last": self._last}
-        lines = ["def update(k, i_abc, speed_rpm, mode='normal', acc_z=0.0):",
-                 f"    {', '.join(names[:len(INPUTS)])} = i_abc[0], i_abc[1], i_abc[2], speed_rpm, mode, acc_z"]
+        env = {"last": self._last, "NO_MRU": NO_MRU}
+        lines = ["def update(k, i_abc, speed_rpm, mode='normal', mru=NO_MRU):",
+                 f"    {', '.join(names[:len(INPUTS)])} = i_abc[0], i_abc[1], i_abc[2], speed_rpm, mode, mru[0], mru[1]"]
         n = len(INPUTS)
         for j, (st, idx) in enumerate(self._wiring):
             env[f"step{j}"] = st.step
@@ -148,7 +149,8 @@ class PipelineBank:
         self._update_source = "\n".join(lines)
         exec(compile(self._update_source, f"<PipelineBank.update {self.names}>", "exec"), env)  # noqa: S102
         fn = env["update"]
-        fn.__doc__ = "One sample of thruster k (i_abc: 3 floats [A], speed [rpm], mode) -> features, a tuple of floats."
+        fn.__doc__ = ("One sample of thruster k (i_abc: 3 floats [A], speed [rpm], mode, mru: (acc_z_stern [m/s^2], "
+                      "pitch_rate [rad/s])) -> features, a tuple of floats.")
         return fn
 
     @property
@@ -164,10 +166,11 @@ class PipelineBank:
         vals = self._last[0]
         return {n: vals[i] for i, n in enumerate(self.names)} if vals else {}   # later names shadow earlier
 
-    def update(self, k: int, i_abc, speed_rpm: float, mode="normal") -> tuple:
-        """One sample of thruster k (0 <= k < K): i_abc 3 floats [A], speed [rpm], mode -> features, a
-        tuple of floats. (Each bank replaces this method by straight-line code, `_compile_update`.)"""
-        return self.update(k, i_abc, speed_rpm, mode)
+    def update(self, k: int, i_abc, speed_rpm: float, mode="normal", mru=NO_MRU) -> tuple:
+        """One sample of thruster k (0 <= k < K): i_abc 3 floats [A], speed [rpm], mode, the MRU's two
+        channels -> features, a tuple of floats. (Each bank replaces this method by straight-line code,
+        `_compile_update`.)"""
+        return self.update(k, i_abc, speed_rpm, mode, mru)
 
     def reset(self, k: int) -> None:
         if not 0 <= k < self.K:
@@ -176,11 +179,12 @@ class PipelineBank:
             st.reset(k)
 
     def update_block(self, i_abc, speed_rpm, mode=None, rows=None, lengths=None, restart=None,
-                     extra: Sequence[str] = (), acc_z=None) -> np.ndarray:
+                     extra: Sequence[str] = (), mru=None) -> np.ndarray:
         """n samples each of m thrusters -> (m, n, F) features, float64.
 
         i_abc (m, n, 3) [A], speed_rpm (m, n) [rpm], mode (m, n) of "normal"/"adverse" or 0/1
-        (default all normal), acc_z (m, n) the MRU's stern acceleration [m/s^2] (default 0). rows: which thrusters of the bank the m rows are (default 0..K-1).
+        (default all normal), mru (m, n, 2) the MRU's stern acceleration [m/s^2] and pitch rate [rad/s]
+        (default 0). rows: which thrusters of the bank the m rows are (default 0..K-1).
         lengths (m,): row i holds lengths[i] <= n valid samples at its start (the rest is ignored
         and its features are NaN); the state advances by exactly lengths[i] samples. restart (m, n)
         bool: the thruster's stream starts afresh at that sample (`reset` just before it).
@@ -195,9 +199,9 @@ class PipelineBank:
         mode = np.zeros((m, n)) if mode is None else np.asarray(mode)
         if mode.shape != (m, n):
             raise ValueError(f"mode must have shape {(m, n)}, got {mode.shape}")
-        acc = np.zeros((m, n)) if acc_z is None else np.asarray(acc_z, dtype=float)
-        if acc.shape != (m, n):
-            raise ValueError(f"acc_z must have shape {(m, n)}, got {acc.shape}")
+        mru = np.zeros((m, n, 2)) if mru is None else np.asarray(mru, dtype=float)
+        if mru.shape != (m, n, 2):
+            raise ValueError(f"mru must have shape {(m, n, 2)}, got {mru.shape}")
         if rows is None:
             if m != self.K:
                 raise ValueError(f"{m} rows of samples for a bank of {self.K} thrusters: pass rows=")
@@ -215,13 +219,13 @@ class PipelineBank:
             idx = idx + tuple(self._index[e] for e in extra)
         out = np.empty((m, n, len(idx)))
         if restart is None and lengths is None and m * n <= SMALL_BLOCK:   # cheaper sample by sample
-            for i, (k, ia, sp, md, az) in enumerate(zip(rows.tolist(), i_abc.tolist(), speed.tolist(), mode.tolist(),
-                                                        acc.tolist())):
+            for i, (k, ia, sp, md, mu) in enumerate(zip(rows.tolist(), i_abc.tolist(), speed.tolist(), mode.tolist(),
+                                                        mru.tolist())):
                 for j in range(n):
-                    f = self.update(k, ia[j], sp[j], md[j], az[j])
+                    f = self.update(k, ia[j], sp[j], md[j], mu[j])
                     out[i, j] = [self._last[0][t] for t in idx] if extra else f
             return out
-        raw = [i_abc[:, :, 0], i_abc[:, :, 1], i_abc[:, :, 2], speed, mode, acc]
+        raw = [i_abc[:, :, 0], i_abc[:, :, 1], i_abc[:, :, 2], speed, mode, mru[:, :, 0], mru[:, :, 1]]
         if restart is None and lengths is None:          # the common case: one pass over the whole block
             if m and n:
                 self._take(self._run(rows, raw), idx, out)
@@ -278,17 +282,17 @@ class FeaturePipeline:
         v = self.bank.last_value("i_rms_raw")
         return v if type(v) is float else float(np.asarray(v).reshape(-1)[-1])   # after update_block: its last
 
-    def update(self, i_abc, speed_rpm: float, mode="normal", acc_z: float = 0.0) -> tuple:
+    def update(self, i_abc, speed_rpm: float, mode="normal", mru=NO_MRU) -> tuple:
         """One sample -> the features (PipelineSettings.feature_names)."""
-        return self.bank.update(0, i_abc, speed_rpm, mode, acc_z)
+        return self.bank.update(0, i_abc, speed_rpm, mode, mru)
 
-    def update_block(self, i_abc, speed_rpm, mode=None, extra: Sequence[str] = (), acc_z=None) -> np.ndarray:
-        """n samples (i_abc (n, 3), speed (n,), mode (n,), acc_z (n,)) -> (n, F), state carried on."""
+    def update_block(self, i_abc, speed_rpm, mode=None, extra: Sequence[str] = (), mru=None) -> np.ndarray:
+        """n samples (i_abc (n, 3), speed (n,), mode (n,), mru (n, 2)) -> (n, F), state carried on."""
         i_abc = np.asarray(i_abc, dtype=float)
         m = None if mode is None else np.asarray(mode)[None]
-        a = None if acc_z is None else np.asarray(acc_z, dtype=float)[None]
+        a = None if mru is None else np.asarray(mru, dtype=float)[None]
         return self.bank.update_block(i_abc[None], np.asarray(speed_rpm, dtype=float)[None], m, extra=extra,
-                                      acc_z=a)[0]
+                                      mru=a)[0]
 
     def reset(self) -> None:
         self.bank.reset(0)
@@ -302,7 +306,7 @@ class FeaturePipeline:
         self.__dict__.update(d)
         self.update = functools.partial(self.bank.update, 0)
 
-    def replay(self, i_abc: np.ndarray, speed_rpm: np.ndarray, mode=None, acc_z=None) -> np.ndarray:
+    def replay(self, i_abc: np.ndarray, speed_rpm: np.ndarray, mode=None, mru=None) -> np.ndarray:
         """A whole stream on a fresh pipeline -> (N, F) features, identical to calling update sample by
         sample; this pipeline's own state is untouched. mode: "normal"/"adverse" (or 0/1), default normal."""
-        return FeaturePipeline(self.settings).update_block(i_abc, speed_rpm, mode, acc_z=acc_z)
+        return FeaturePipeline(self.settings).update_block(i_abc, speed_rpm, mode, mru=mru)

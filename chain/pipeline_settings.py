@@ -14,10 +14,11 @@ from chain import drive
 from chain.stages import design_kalman
 
 # raw signals of every sample: phase currents [A], measured speed [rpm], the drive's mode, and the
-# optional motion reference unit's vertical acceleration at the stern [m/s^2, z up] (0 when absent:
-# only the "motion" variant's stages read it, and a model records which inputs it needs)
-INPUTS = ("i_a", "i_b", "i_c", "speed_rpm", "drive_mode", "acc_z_stern")
-OPTIONAL_INPUTS = ("acc_z_stern",)
+# optional motion reference unit's two channels (the wire's `mru` field): vertical acceleration at the
+# stern [m/s^2, z up] and pitch rate [rad/s, bow-up positive] (0 when absent: only the MRU variants'
+# stages read them, and a model records which inputs it needs)
+INPUTS = ("i_a", "i_b", "i_c", "speed_rpm", "drive_mode", "acc_z_stern", "pitch_rate")
+OPTIONAL_INPUTS = ("acc_z_stern", "pitch_rate")
 
 PAPER_FEATURES = ("omega", "domega", "i_rms", "di_rms", "mode")
 
@@ -51,7 +52,8 @@ class PipelineSettings:
             cfg = config.load("pipeline.toml")
         k = cfg["kalman"]
         variant = variant or cfg.get("variant", "paper")
-        groups = cfg.get("variants", {}).get(variant, {}).get("groups")
+        vcfg = cfg.get("variants", {}).get(variant, {})
+        groups = vcfg.get("groups")
         if groups is None and variant != "paper":
             raise ValueError(f"pipeline variant {variant!r} is not in configs/pipeline.toml [variants] "
                              f"({', '.join(cfg.get('variants', {})) or 'none'})")
@@ -61,13 +63,18 @@ class PipelineSettings:
                 if "lags" in groups else None)
         heave = dict(cfg["heave"]) if "heave" in groups else None
         fc = None
+        needed = {"acc_z_stern"} if "heave" in groups else set()
         if "forecast" in groups:
             f = cfg["forecast"]
-            fc = {"signals": list(f["drive_signals"]) + (list(f["motion_signals"]) if "heave" in groups else []),
+            fc = {"signals": list(f["drive_signals"]),
                   "history": float(f["history"]), "step": float(f["step"]), "horizons": [float(h) for h in f["horizons"]],
                   "ridge": float(f["ridge"])}
+            if vcfg.get("mru"):                  # the variant forecasts from the MRU's channels too, over their own history
+                fc.update({"mru_signals": list(f["mru_signals"]), "mru_history": float(f["mru_history"]),
+                           "mru_step": float(f["mru_step"]), "ridge": float(f["mru_ridge"])})
+                needed |= set(f["mru_signals"]) & set(OPTIONAL_INPUTS)
         names = feature_group_names(groups, lags, heave, fc)
-        inputs = tuple(OPTIONAL_INPUTS) if "heave" in groups else ()
+        inputs = tuple(x for x in OPTIONAL_INPUTS if x in needed)
         tl = cfg.get("torque_loss", {}) if {"torque_loss", "episode", "lags", "heave", "forecast"} & set(groups) else {}
         return cls(float(cfg["sample_rate"]), float(cfg["rms_window"]), float(k["speed"]["q"]), float(k["speed"]["r"]),
                    float(k["current"]["q"]), float(k["current"]["r"]), names, variant, inputs,
@@ -86,7 +93,7 @@ class PipelineSettings:
         if self.heave and "acc_z_stern" in self.inputs:
             longest = max(longest, float(self.heave["settle"]), max(self.heave["lags"]))
         if self.forecast:
-            longest = max(longest, float(self.forecast["history"]))
+            longest = max(longest, float(self.forecast["history"]), float(self.forecast.get("mru_history", 0.0)))
         return longest + kalman_settle_seconds(self)
 
     def as_dict(self) -> dict:

@@ -28,8 +28,8 @@ def features_of(mons: list, msgs: list) -> list:
             continue
         X = np.frombuffer(b"".join([msgs[i]._x for i in idx]), "<f8").reshape(len(idx), n, wire.NCOL)   # (g, n, 4)
         mode = np.array([[1.0 if msgs[i].mode == "adverse" else 0.0] for i in idx]).repeat(n, axis=1)
-        acc = np.array([[r[0] for r in msgs[i].mru] for i in idx]) if mru else None
-        F, P = features_block([mons[i].det for i in idx], X[:, :, :3], X[:, :, 3], mode, acc, extra=("i_rms_raw",))
+        mr = np.array([msgs[i].mru for i in idx]) if mru else None          # (g, n, 2)
+        F, P = features_block([mons[i].det for i in idx], X[:, :, :3], X[:, :, 3], mode, mr, extra=("i_rms_raw",))
         FS, RMS, PS = F[:, :, :-1].tolist(), F[:, :, -1].tolist(), P.tolist()
         for j, i in enumerate(idx):
             out[i] = (FS[j], RMS[j], PS[j])

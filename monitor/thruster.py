@@ -35,7 +35,7 @@ from core.series import Histogram
 from chain.classifier import Classifier
 from chain.detector import Detector
 from chain.model_file import check_pipeline, load_model, settings_for
-from chain.pipeline import PipelineBank, PipelineSettings
+from chain.pipeline import NO_MRU, PipelineBank, PipelineSettings
 from monitor.inbox import features_of
 from monitor.stream_guard import BAD, StreamGuard
 from monitor.thruster_recording import ThrusterRecording
@@ -316,7 +316,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         """`features` of a one-sample message on the per-sample path: plain floats, no numpy (bit-for-bit
         the block path's numbers, monitor/pipeline.py)."""
         a, b, c, w = m.rows[0]
-        return self.det.one((a, b, c), w, m.mode, m.mru[0][0] if m.mru is not None else 0.0)
+        return self.det.one((a, b, c), w, m.mode, m.mru[0] if m.mru is not None else NO_MRU)
 
     def decide(self, m: wire.Motor, FS, RMS, PS) -> None:
         """The samples of one accepted message, in order, from their features and class probabilities:

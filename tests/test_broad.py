@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from chain import model_file
-from chain.features import Forecast, forecast_inputs, forecast_lags
+from chain.features import Forecast, forecast_inputs, forecast_lag_sets
 from chain.pipeline import PipelineSettings, build_stages
 from training import broad
 
@@ -43,7 +43,8 @@ def test_forecast_stage_is_the_weighted_sum_of_its_inputs():
     reads are the causal past: 0.2 .. 4 s."""
     st = PipelineSettings.from_config(variant="forecast")
     names = forecast_inputs(st.forecast)
-    assert forecast_lags(st.forecast)[0] == pytest.approx(0.2) and forecast_lags(st.forecast)[-1] == pytest.approx(4.0)
+    (_, lags), = forecast_lag_sets(st.forecast)
+    assert lags[0] == pytest.approx(0.2) and lags[-1] == pytest.approx(4.0)
     n = len(names)
     w = np.linspace(-1, 1, n)
     stage = Forecast(1, names, [0.0, 1.0], {"weights": [w.tolist(), (2 * w).tolist()], "bias": [0.5, -0.5]})

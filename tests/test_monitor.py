@@ -360,7 +360,7 @@ def test_motion_model_uses_and_needs_the_mru_channel(tmp_path):
     r = simulate(config.plant_params(), conditions.parse("12"), 12.0, seed=4)[0]
     i_abc = np.column_stack([r["i_a"], r["i_b"], r["i_c"]])
     acc, rate = np.asarray(r["acc_z_stern"], float), np.asarray(r["pitch_rate"], float)
-    F = FeaturePipeline(st).replay(i_abc, r["speed_rpm"], r["mode"], acc)
+    F = FeaturePipeline(st).replay(i_abc, r["speed_rpm"], r["mode"], np.column_stack([acc, rate]))
     keep = np.arange(0, len(F), 20)
     b = tmodel.fit(F[keep], r["state"][keep], {"max_depth": 3, "n_estimators": 10}, tmodel_cfg(), weights="balanced")
     path = tmodel.save_model(b, tmp_path / "motion.ubj", {"kind": "propvent-model", "model_kind": "states",

@@ -43,7 +43,7 @@ def stream():
 @pytest.fixture(scope="module")
 def streams():
     """K_STREAMS thrusters from four real conditions (two ventilate and switch modes, one does not),
-    each thruster at its own offset: i_abc (K, N, 3), speed (K, N), mode (K, N) strings."""
+    each thruster at its own offset: i_abc (K, N, 3), speed (K, N), mode (K, N) strings, mru (K, N, 2)."""
     rs = simulate(config.plant_params(), conditions.parse("12,7,28,1"), 10.0, seed=5)
     N = 7000
     i_abc, speed, mode, acc = [], [], [], []
@@ -52,7 +52,7 @@ def streams():
         i_abc.append(np.column_stack([r["i_a"], r["i_b"], r["i_c"]])[off:off + N])
         speed.append(r["speed_rpm"][off:off + N])
         mode.append(np.asarray(r["mode"])[off:off + N])
-        acc.append(np.asarray(r["acc_z_stern"], float)[off:off + N])
+        acc.append(np.column_stack([r["acc_z_stern"], r["pitch_rate"]])[off:off + N])
     mode = np.array(mode)
     assert {"normal", "adverse"} <= set(mode.ravel()) and any(len(set(m)) == 2 for m in mode)
     return np.array(i_abc), np.array(speed), mode, np.array(acc)
@@ -85,10 +85,10 @@ def test_replay_equals_sample_by_sample(stream, variant):
     i_abc, rpm, r = stream
     st = variant_settings(variant)
     assert set(r["mode"]) == {"normal", "adverse"}  # the dataset switches, so both modes are replayed
-    acc = np.asarray(r["acc_z_stern"], float)
+    acc = np.column_stack([r["acc_z_stern"], r["pitch_rate"]])
     fast = FeaturePipeline(st).replay(i_abc, rpm, r["mode"], acc)
     fp = FeaturePipeline(st)
-    slow = np.array([fp.update(i_abc[k], rpm[k], r["mode"][k], float(acc[k])) for k in range(len(rpm))])
+    slow = np.array([fp.update(i_abc[k], rpm[k], r["mode"][k], acc[k].tolist()) for k in range(len(rpm))])
     np.testing.assert_array_equal(fast, slow)        # bit for bit
     assert fast.shape == (len(rpm), len(st.feature_names)) and np.isfinite(fast).all()
 
@@ -117,7 +117,7 @@ def test_blocks_of_a_bank_equal_per_sample_updates(streams, variant):
             j = pos[k]
             if restart[k, j]:
                 bank.reset(k)
-            got[k, j] = bank.update(k, i_abc[k, j].tolist(), float(speed[k, j]), str(mode[k, j]), float(acc[k, j]))
+            got[k, j] = bank.update(k, i_abc[k, j].tolist(), float(speed[k, j]), str(mode[k, j]), acc[k, j].tolist())
             pos[k] += 1
             calls[kind] += 1
             continue
@@ -130,14 +130,14 @@ def test_blocks_of_a_bank_equal_per_sample_updates(streams, variant):
             lengths = np.minimum(lengths, rng.integers(0, n + 1, len(rows)))
         I = np.zeros((len(rows), n, 3))
         S, M, R = np.zeros((len(rows), n)), np.full((len(rows), n), "normal", dtype=object), np.zeros((len(rows), n), bool)
-        A = np.zeros((len(rows), n))
+        A = np.zeros((len(rows), n, 2))
         for i, (k, L) in enumerate(zip(rows, lengths)):
             sl = slice(pos[k], pos[k] + L)
             I[i, :L], S[i, :L], M[i, :L], R[i, :L] = i_abc[k, sl], speed[k, sl], mode[k, sl], restart[k, sl]
             A[i, :L] = acc[k, sl]
         full = (lengths == n).all()
         out = bank.update_block(I, S, M, rows=None if len(rows) == K else rows,
-                                lengths=None if full else lengths, restart=R if R.any() else None, acc_z=A)
+                                lengths=None if full else lengths, restart=R if R.any() else None, mru=A)
         assert out.shape == (len(rows), n, F)
         for i, (k, L) in enumerate(zip(rows, lengths)):
             got[k, pos[k]:pos[k] + L] = out[i, :L]
@@ -163,7 +163,7 @@ def _signals(streams, st=None):
     """Every named signal of the pipeline on the streams (inputs for the stage-by-stage check)."""
     i_abc, speed, mode, acc = streams
     bank = PipelineBank(st, K=len(speed))
-    bank.update_block(i_abc, speed, mode, acc_z=acc)
+    bank.update_block(i_abc, speed, mode, mru=acc)
     return bank.signals
 
 

@@ -88,7 +88,7 @@ def forecast_design(root: Path, split: str, settings, row_rate: float = 5.0):
     from chain.features import forecast_inputs
     from chain.pipeline import FeaturePipeline
     from plant_sim.dataset import read_condition
-    from training.data import dataset_manifest
+    from training.data import dataset_manifest, stream_mru
     fc, rate = settings.forecast, settings.sample_rate
     names = forecast_inputs(fc)
     step = max(1, int(round(rate / row_rate)))
@@ -99,8 +99,8 @@ def forecast_design(root: Path, split: str, settings, row_rate: float = 5.0):
         for c in dataset_manifest(d, sea)["conditions"]:
             cols = read_condition(d / c["file"])
             i_abc = np.column_stack([cols["i_a"], cols["i_b"], cols["i_c"]])
-            acc = cols["acc_z_stern"] if "acc_z_stern" in settings.inputs else None
-            F = FeaturePipeline(settings).update_block(i_abc, cols["speed_rpm"], cols["mode"], extra=names, acc_z=acc)
+            F = FeaturePipeline(settings).update_block(i_abc, cols["speed_rpm"], cols["mode"], extra=names,
+                                                       mru=stream_mru(cols, settings))
             h = np.asarray(cols["h_over_R"], float)
             keep = np.arange(int(np.ceil(settings.warmup_seconds * rate)), len(h) - max(ahead), step)
             X.append(F[keep][:, len(settings.feature_names):])
@@ -360,6 +360,8 @@ def report(root: Path, out: Path, variants=("forecast", "motion_forecast")) -> d
                        "recall": metrics.per_state_recall(sub.y, pred[m])}
         cands = np.round(np.arange(0.05, 1.0, 0.05), 3)
         r["tradeoff_test"] = [{"threshold": float(c), **_brief(episodes.score(te.y, te.y, p >= c, te.t, g))} for c in cands]
+        Xf, Yf, Pf = forecast_design(root, "test", settings)
+        r["forecaster_test_r2"] = forecast_skill(settings.forecaster, Xf, Yf, Pf, settings.forecast["horizons"])
         r["targets"] = judged(r, sman, "motion" in v)
         res[v] = r
         print(f"{v}: {json.dumps({k: r[k] for k in ('all', 'calm') if k in r})}", flush=True)
@@ -416,6 +418,12 @@ def render(res: dict) -> str:
             lines += ["", "Issue 19's targets (configs/targets.toml):", "", "| quantity | target | measured | met |",
                       "|---|---|---|---|"] + [f"| {x['quantity']} | {x['target']} | {x['ours']} | {x['met']} |"
                                               for x in r["targets"]]
+        if r.get("forecaster_test_r2"):
+            sk = r["forecaster_test_r2"]
+            lines += ["", "Forecaster R^2 on the test split (h/R ahead; persistence of the true h/R beside it):", "",
+                      "| | " + " | ".join(f"+{x['horizon_s']:g} s" for x in sk) + " |", "|---|" + "---|" * len(sk),
+                      "| forecaster | " + " | ".join(f"{x['r2']:.2f}" for x in sk) + " |",
+                      "| persistence | " + " | ".join(f"{x['persistence_r2']:.2f}" for x in sk) + " |"]
         rec = r["states"]["per_state_recall"] if "per_state_recall" in r["states"] else r["states"].get("recall")
         lines += ["", f"States model, all test rows: {json.dumps(rec)}; balanced accuracy "
                       f"{_f(r['states'].get('balanced_accuracy'), '{:.3f}')}", "",

@@ -306,7 +306,8 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
             buf[k][:, done:done + m] = out[k]
         if dets is not None:
             # applied[c]: the mode the drive runs in during this block
-            blk = (out["i_abc"], out["speed_rpm"], np.repeat(np.array(applied)[:, None], m, axis=1), out["acc_z_stern"])
+            blk = (out["i_abc"], out["speed_rpm"], np.repeat(np.array(applied)[:, None], m, axis=1),
+                   np.stack([out["acc_z_stern"], out["pitch_rate"]], axis=2))
             if done < w0:          # --warmup: only the pipelines run (they settle), nothing is decided
                 F = features_block(dets, *blk, classify=False)[0] if bank is not None else None
             else:

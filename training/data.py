@@ -84,20 +84,28 @@ def oracle_features(cols: dict, keep: np.ndarray, rate: float) -> np.ndarray:
     return np.column_stack([h[keep], *lagged, v, beta[keep], dbeta, mode_values(cols["mode"])[keep]])
 
 
+def stream_mru(cols: dict, settings: PipelineSettings):
+    """A dataset stream's MRU channels (n, 2): acc_z_stern [m/s^2], pitch_rate [rad/s], as the wire's `mru`
+    field carries them, when the settings read them; else None."""
+    if not settings.inputs:
+        return None
+    missing = [c for c in ("acc_z_stern", "pitch_rate") if c not in cols]
+    if missing:
+        raise ValueError(f"the {settings.variant} pipeline needs the dataset columns {missing}: regenerate the data "
+                         "with `propvent dataset`")
+    return np.column_stack([cols["acc_z_stern"], cols["pitch_rate"]])
+
+
 def stream_rows(cols: dict, settings: PipelineSettings, train_rate: float, warmup: float, cond_no: int, sea: str,
                 cat: int) -> Rows:
     """Replay one condition's 1 kHz stream through the pipeline and subsample it."""
     rate = settings.sample_rate
     step = max(1, int(round(rate / train_rate)))
     i_abc = np.column_stack([cols["i_a"], cols["i_b"], cols["i_c"]])
-    acc = None
-    if "acc_z_stern" in settings.inputs:      # the motion variant: its heave estimate settles first
-        if "acc_z_stern" not in cols:
-            raise ValueError("the motion pipeline needs the dataset column acc_z_stern: regenerate the data with "
-                             "`propvent dataset`")
-        acc = cols["acc_z_stern"]
+    mru = stream_mru(cols, settings)
+    if settings.heave and mru is not None:      # the motion variant: its heave estimate settles first
         warmup = max(warmup, float(settings.heave["settle"]))
-    feats = FeaturePipeline(settings).replay(i_abc, cols["speed_rpm"], cols["mode"], acc)
+    feats = FeaturePipeline(settings).replay(i_abc, cols["speed_rpm"], cols["mode"], mru)
     keep = np.arange(int(round(warmup * rate)), len(feats), step)
     n = len(keep)
     return Rows(feats[keep], cols["state"][keep].astype(np.int8), np.full(n, cond_no, np.int16),

@@ -32,7 +32,8 @@ from core.realtime import die_with_parent, process_stopped
 
 log = logging.getLogger("propvent.monitor")
 
-_LOOP, _WITHHELD, _FLAGS = 0, 8, 16          # shared memory: loop mark (ns), beats withheld, one byte per thruster
+# shared memory: loop mark (ns), beats withheld, the longest interval between two beats sent (ns), one byte per thruster
+_LOOP, _WITHHELD, _MAXGAP, _FLAGS = 0, 8, 16, 24
 
 
 class Heartbeat:
@@ -94,6 +95,12 @@ class Heartbeat:
         """Beats not sent because the loop had stalled (or the monitor was stopped)."""
         return struct.unpack_from("q", self.shm, _WITHHELD)[0]
 
+    @property
+    def longest_gap_s(self) -> float:
+        """The longest interval between two beats sent [s]: the sender's own scheduling on this host (a drive
+        falls back when it exceeds [watchdog] heartbeat_timeout); beats withheld on purpose reset it."""
+        return struct.unpack_from("q", self.shm, _MAXGAP)[0] / 1e9
+
     def alive(self) -> bool:
         """False once the sender has ended (the monitor then stops: its drives would fall back anyway)."""
         if self._thread is not None:
@@ -147,7 +154,7 @@ class Heartbeat:
         """Beat every period while the loop's mark is fresh (and, in a forked sender, the monitor
         `parent` runs); new keys from the pipe; 0 when the pipe closes, 1 when the parent is gone."""
         os.set_blocking(self._r, False)
-        pubs, buf, seq, withheld = [], b"", 0, 0
+        pubs, buf, seq, withheld, last, gap = [], b"", 0, 0, 0, 0
         next_t = time.monotonic()
         while True:
             try:
@@ -167,7 +174,12 @@ class Heartbeat:
             elif ns - mark > self.stall_ns or (parent is not None and process_stopped(parent)):
                 withheld += 1
                 struct.pack_into("q", self.shm, _WITHHELD, withheld)
+                last = 0
             else:
+                if last and ns - last > gap:
+                    gap = ns - last
+                    struct.pack_into("q", self.shm, _MAXGAP, gap)
+                last = ns
                 seq += 1
                 hb = wire.heartbeat(self.sid, seq)
                 for k, p in enumerate(pubs):

@@ -298,6 +298,7 @@ def run(a, prep: Prepared | None = None) -> dict:
             m.flush_log()
         summary = summarize(final=True)
         summary["heartbeats_withheld"] = heartbeat.withheld
+        summary["heartbeat_longest_gap_s"] = round(heartbeat.longest_gap_s, 4)
         summary["loop_stalls_s"] = [round(x, 3) for x in loop_stalls[:100]]
         for t in tokens:
             t.undeclare()

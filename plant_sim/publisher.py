@@ -126,8 +126,12 @@ class RealtimePlant:
         self.cmd_applied_us = Histogram()
         self.stats = {"thrusters": self.k, "sid": self.sid, "samples": 0, "messages": 0, "commands_applied": 0,
                       "commands_rejected": 0, "rejected": {}, "mode_changes": 0, "late_over_period": 0,
-                      "failsafes": 0, "alarms": 0, "alarm_reasons": {}, "monitor_back": 0, "applied_seq_max": 0, "errors": 0, "inbox_dropped": 0}
+                      "failsafes": 0, "alarms": 0, "alarm_reasons": {}, "monitor_back": 0, "applied_seq_max": 0, "errors": 0, "inbox_dropped": 0,
+                      "stalled_passes": 0}
         self.failsafe_ms: collections.deque = collections.deque(maxlen=1000)   # detection delays
+        # watchdog passes come every batch; one this much later than that follows a stall of this process
+        self._watch_ns, self._last_stall = None, (0, 0)
+        self._stall_ns = int(self.batch * 1e9 / rate + self.hb_timeout_ns / 3)
         self.applied: collections.deque = collections.deque(maxlen=1000)      # (sid, seq, sample_seq) applied
         self.summary_json = None
         self._stop = False
@@ -146,6 +150,13 @@ class RealtimePlant:
 
     # --- watchdog --------------------------------------------------------------------------------
     def _watchdog(self, now: int) -> None:
+        # a pass that comes late follows a stall of this process (a loaded host): counted, and named in a
+        # fail-safe's log line, so a silence can be told from the drive's own stall (issue 20 item 4)
+        gap = now - (self._watch_ns or now)
+        self._watch_ns = now
+        if gap > self._stall_ns:
+            self.stats["stalled_passes"] += 1
+            self._last_stall = (now, gap)
         for k in range(self.k):
             w = self.watch[k]
             alarms0 = w.alarms
@@ -174,8 +185,10 @@ class RealtimePlant:
                 self.stats["failsafes"] += 1
                 self.stats["mode_changes"] += changed
                 self.failsafe_ms.append(round(delay_ms, 3))
-                log.warning("%s FAIL-SAFE: monitor lost (%s); %s mode (%.1f ms after detection)", self.names[k], why,
-                            self.fallback, delay_ms)
+                t_st, g_st = self._last_stall
+                stall = f"; this loop last stalled {g_st / 1e6:.0f} ms, {(now - t_st) / 1e6:.0f} ms ago" if t_st else ""
+                log.warning("%s FAIL-SAFE: monitor lost (%s); %s mode (%.1f ms after detection%s)", self.names[k], why,
+                            self.fallback, delay_ms, stall)
             elif not self.obeying[k] and ok:
                 self.obeying[k] = True
                 self.stats["monitor_back"] += 1

@@ -75,8 +75,9 @@ def check_model(model, strategy: str = "predict", trigger_model=None, duration: 
     trigger model: ValueError / FileNotFoundError with one line naming the file, before anything is
     started. Returns the model's path and the monitor arguments that name it and the trigger. Neither
     given: the monitor's model follows the stream (monitor.chains.stream_chains, both checked here), no
-    arguments; unless the run (`duration` s) is not longer than the MRU model's warm-up (60.5 s: the
-    heave estimate's settling), where it would decide nothing: then the drive-only model, and `say` tells why."""
+    arguments; unless the run (`duration` s) is not longer than the MRU model's warm-up (12.5 s: the
+    forecaster's 12 s of MRU history), where it would decide nothing: then the drive-only model, and `say`
+    tells why."""
     from chain.classifier import Classifier
     from chain.model_file import check_trigger, load_model, settings_for, shipped_name
     if model is None and trigger_model is None:

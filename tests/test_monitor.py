@@ -339,7 +339,7 @@ def test_the_model_follows_the_stream_and_an_mru_dropout(endpoint, tmp_path):
     assert p1["model_chain"] == "drive" and p1["counts"]["mru_dropouts"] == 1 and p1["counts"]["missing_input"] == 0
     assert p1["counts"]["samples"] == p2["counts"]["samples"] == 10000
     assert "pod1: MRU channel lost at seq 3000" in err
-    # warm-ups: pod1 the MRU model's (60.5 s, longer than its 3 s) then the drive model's from the dropout
+    # warm-ups: pod1 the MRU model's (12.5 s, longer than its 3 s) then the drive model's from the dropout
     # on; pod2 the drive model's from the start (states of the warm-up: no decision)
     warm = PipelineSettings.from_config(variant="forecast").warmup_seconds
     assert abs(p1["state_share"]["5"] - (3.0 + warm) / 10) < 0.002, p1["state_share"]

@@ -273,3 +273,43 @@ def test_the_drive_knows_its_monitor(tmp_path, endpoint):
     assert not any(seq >= 100 for _, seq, _ in stats["applied"]), stats["applied"]   # no impostor command applied
     assert stats["rejected"].get("alarm: not one live monitor (fail-safe)", 0) >= 1, stats["rejected"]
     assert stats["obeying"][1] is False     # pod2 never had a monitor it could obey
+
+
+def test_a_stalled_drive_loop_does_not_fall_back_on_heartbeats_it_slept_through(secured):
+    """Issue 20 item 4: on a loaded host the drive's own process can be descheduled longer than the
+    heartbeat timeout. The heartbeats that come meanwhile wait in Zenoh's ring, which its own threads
+    fill, so the first pass after waking sees them. SIGSTOP the real plant process for 0.4 s beside a
+    live monitor: no fail-safe, the stall counted. Then the monitor really goes: the drive falls back."""
+    import os
+    import signal
+    endpoint, creds = secured
+    proc = subprocess.Popen(propvent_cmd("sim", "--condition", "1", "--duration", "8", "--connect", endpoint,
+                                         "--zenoh-config", creds["plant"], "--batch", "10"),
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    watch, mon = Watch(endpoint, creds["observer"]), FakeMonitor(endpoint, creds["monitor"])
+    try:
+        deadline = time.monotonic() + 20
+        while watch.last is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert watch.last is not None, "no samples from the plant"
+        mon.start()
+        time.sleep(0.5)
+        mon.send(1, watch.last[0], watch.last[1], "adverse")
+        assert watch.mode_after(time.monotonic() - 0.05, "adverse") is not None
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(0.4)
+        os.kill(proc.pid, signal.SIGCONT)
+        time.sleep(1.0)
+        assert watch.last[2] == "adverse" and not [c for c in watch.changes if c[1] == "normal"][1:], watch.changes
+        t_gone = time.monotonic()
+        mon.run = False                          # heartbeats stop, the token stays: only the silence tells
+        mon.thread.join()
+        fs = watch.mode_after(t_gone, "normal")
+        assert fs is not None and fs < 0.5, fs
+    finally:
+        mon.close()
+        watch.close()
+        out, err = proc.communicate(timeout=40)
+    assert proc.returncode == 0, err
+    stats = json.loads(out.strip().splitlines()[-1])["sim"]
+    assert stats["stalled_passes"] >= 1 and stats["failsafes"] == 1, (stats["stalled_passes"], stats["failsafes"], err[-2000:])

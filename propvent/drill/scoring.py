@@ -45,6 +45,8 @@ def score(d, segs, verified) -> dict:
         "insider": insider(d.impostor_rounds, d.lie_rounds, d.flood_rounds),
         "load": len(d.loaders),
         "plant_failsafes_outside_faults": sum(s.get("failsafes", 0) for s in d.sim_final) - d.fault_failsafes,
+        "plant_stalled_passes": sum(s.get("stalled_passes", 0) for s in d.sim_final),
+        "heartbeat_longest_gap_s": max((m.get("heartbeat_longest_gap_s") or 0.0 for m in d.mon_final), default=None),
     }
     return res
 
@@ -108,6 +110,11 @@ def table(r) -> list[tuple]:
         ("errors while handling a message (monitor)", r["monitor_errors"], "0", r["monitor_errors"] == 0),
         ("plant fail-safes outside the faults (spurious)", r.get("plant_failsafes_outside_faults"), "0",
          r.get("plant_failsafes_outside_faults") == 0),
+        ("plant watchdog passes after a stall of its own loop (more than a batch + 50 ms late)",
+         r.get("plant_stalled_passes"), "-", None),
+        ("longest interval between two heartbeats the monitor sent (its sender's scheduling)",
+         "-" if r.get("heartbeat_longest_gap_s") is None else f"{r['heartbeat_longest_gap_s'] * 1e3:.0f} ms",
+         "< 150 ms (heartbeat_timeout)", None if r.get("heartbeat_longest_gap_s") is None else r["heartbeat_longest_gap_s"] < 0.15),
         ("plant fail-safes caused by a slow subscriber", r["failsafes_during_slow_subscriber"], "0",
          r["failsafes_during_slow_subscriber"] == 0),
         ("recording segments verified", f"{r['segments_verified']} / {r['segments']}", "all but the killed ones", None),

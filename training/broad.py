@@ -278,13 +278,13 @@ def train(root: Path, variant: str, names: dict, nthread: int = 2) -> dict:
                            "forecaster_validation_r2": skill},
               "hyperparameters": hypers[best["hyper"]], "xgboost": xgb.__version__}
     smodel = model.save_model(best["booster"], names["states"], {
-        **common, "name": names["states"], "model_kind": "states", "class_weighting": best["weighting"],
+        **common, "name": Path(names["states"]).stem, "model_kind": "states", "class_weighting": best["weighting"],
         "classes": {str(k): STATE_NAMES[k] for k in (1, 2, 3, 4)},
         "selection": {"rule": "highest mean recall of states 2-4 with state-1 recall >= min_recall_1, on validation",
                       "candidates": tried}})
     op = operating_config()
     tmodel = model.save_model(trig["booster"], names["trigger"], {
-        **common, "name": names["trigger"], "model_kind": "horizon", "class_weighting": "none",
+        **common, "name": Path(names["trigger"]).stem, "model_kind": "horizon", "class_weighting": "none",
         "classes": {"0": "no full ventilation within tau", "1": "full ventilation within tau"},
         "trigger": {"horizon_s": trig["tau"], "threshold": trig["choice"]["threshold"],
                     "false_alarms_per_min_limit": float(op["false_alarms_per_min"]),

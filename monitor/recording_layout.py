@@ -59,6 +59,7 @@ def thruster_blueprint(root: str = "", name: str | None = None):
                                contents=["$origin/**", "- $origin/speed_rpm"]),
             rrb.TimeSeriesView(origin=p("signals/speed_rpm"), name="signals: motor speed [rpm]"),
             rrb.TimeSeriesView(origin=p("features"), name="features"),
+            rrb.TimeSeriesView(origin=p("submergence"), name="submergence h/R: true, and the forecast of now / +0.5 / +1 / +1.5 s"),
             name="signals",
         ),
         rrb.Vertical(
@@ -97,9 +98,10 @@ def default_blueprint(roots=("",)):
                          *panels)
 
 
-def series_styles() -> dict:
+def series_styles(forecasts=()) -> dict:
     """Static styles of the monitor's series, keyed by entity path under a thruster root: every
-    series named, and the state-valued ones coloured per state (STATE_COLORS)."""
+    series named, and the state-valued ones coloured per state (STATE_COLORS). forecasts: the
+    forecaster's keys ("submergence/hR_fc1", ...) when the model has one."""
     import rerun as rr
     lines = {
         "signals/i_a": ("i_a [A]", 0xE41A1CFF), "signals/i_b": ("i_b [A]", 0x377EB8FF),
@@ -111,9 +113,13 @@ def series_styles() -> dict:
         "state/truth": (f"true state ({STATE_AXIS})", 0xF0E442FF),
         "truth/level": ("true level (0 none, 1 partial, 2 full)", 0xF0E442FF),
         "truth/beta_T": ("beta_T: thrust ratio", 0x56B4E9FF),
+        "submergence/true": ("true h/R (simulator)", 0xF0E442FF),
         "commands/mode": ("drive mode (0 normal, 1 adverse)", MODE_COLORS["adverse"]),
         "latency/end_to_end_us": ("end to end latency [us]", None),
     }
+    for key in forecasts:
+        h = float(key.rsplit("hR_fc", 1)[1])
+        lines[key] = (f"h/R forecast {'now' if h == 0 else f'+{h:g} s'}", None)
     out = {}
     for key, (name, color) in lines.items():
         out[key] = rr.SeriesLines(names=name, colors=color) if color is not None else rr.SeriesLines(names=name)

@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from core.constants import FULL, STATE_SHORT
+from chain.features import forecast_names
 from monitor.stream_guard import BAD
 from monitor.thruster_truth import STATE_OF_LEVEL
 
@@ -26,9 +27,13 @@ class ThrusterRecording:
 
     def _init_recording(self, entity: str) -> None:
         self.recorder = None
-        self._buf = np.empty((LOG_BATCH, len(LOG_COLUMNS)))  # one row per sample, flushed to Rerun in batches
+        # the h/R forecaster's outputs, when the model has one, beside the true h/R (issue 19 item 3)
+        fc = self.settings.forecast
+        self._fc_keys = [f"submergence/{n}" for n in forecast_names(fc["horizons"])] if fc else []
+        self._fc_of = (None, [])            # (settings, feature indices of the forecasts) of the running chain
+        self._buf = np.empty((LOG_BATCH, len(LOG_COLUMNS) + len(self._fc_keys)))  # one row per sample, flushed in batches
         self._nbuf = 0
-        self._tbuf = {"seq": [], "t": [], "wall": [], "state": [], "level": [], "beta_T": []}   # truth rows (arrays)
+        self._tbuf = {"seq": [], "t": [], "wall": [], "state": [], "level": [], "beta_T": [], "h_over_R": []}   # truth rows
         self._rbuf = {"seq": [], "t": [], "wall": [], "state": []}     # resolved true states (arrays)
         self._lanes: list = []              # predicted state changes (seq, t_sim, mono_ns, state)
         self._switch_at: dict = {}          # adverse switch seq -> (t_sim, wall_ns, switch number), until judged
@@ -39,6 +44,7 @@ class ThrusterRecording:
     def _record_samples(self, m, states, modes, FS, RMS, PS, lats, tn) -> None:
         """The samples of one decided message: state changes always, every log_every-th sample's row."""
         seq0, dt = m.seq, m.period_ns * 1e-9
+        fci = self._forecast_index()
         for j, (a, b, c, w) in enumerate(m.rows):
             seq, state, feats, p, mode = seq0 + j, states[j], FS[j], PS[j], modes[j]
             t_sim = m.t_sim + j * dt
@@ -50,11 +56,19 @@ class ThrusterRecording:
             if seq % self.log_every == 0:
                 self._buf[self._nbuf] = (seq, t_sim, tn, a, b, c, w, feats[0], feats[1], RMS[j], feats[2],
                                          feats[3], p[0], p[1], p[2], p[3], state, 1.0 if mode == "adverse" else 0.0,
-                                         lats[j])
+                                         lats[j], *[feats[i] if i >= 0 else np.nan for i in fci])
                 self._nbuf += 1
                 if self._nbuf == LOG_BATCH:
                     self.flush_log()
         self._last_proc = (seq0 + m.n - 1, tn)
+
+    def _forecast_index(self) -> list:
+        """Where the running chain's features hold the forecasts this recording logs (-1: not in them)."""
+        if self._fc_of[0] is not self.settings:
+            names = list(self.settings.feature_names)
+            self._fc_of = (self.settings, [names.index(k.split("/")[1]) if k.split("/")[1] in names else -1
+                                           for k in self._fc_keys])
+        return self._fc_of[1]
 
     def attach_recorder(self, recorder, entity: str | None = None) -> None:
         """Log this thruster to `recorder` under `entity` (default self.entity: "<vessel>/<thruster>"):
@@ -64,7 +78,7 @@ class ThrusterRecording:
         if entity is not None:
             self.entity = entity
         self._keys = {}
-        for key, arch in series_styles().items():
+        for key, arch in series_styles(self._fc_keys).items():
             recorder.log_static(self._key(key), arch)
 
     def _key(self, key: str) -> str:
@@ -142,6 +156,7 @@ class ThrusterRecording:
             tb["state"].append(st)
             tb["level"].append(lv[keep].astype(float))
             tb["beta_T"].append(np.asarray(beta, float)[keep])
+            tb["h_over_R"].append(np.asarray(t.values[off:, 0], float)[keep])
             if sum(x.size for x in tb["seq"]) >= 10 * LOG_BATCH:
                 self._flush_truth()
         # previous level unknown (the stream's first truth): no transition into the first sample, which
@@ -196,7 +211,8 @@ class ThrusterRecording:
         self.recorder.log_states(self._key("lanes/truth"), a, a / self.rate, [int(st)], wall_ns=self._wall(a))
 
     def _flush_truth(self) -> None:
-        for buf, cols in ((self._tbuf, (("state", "state/truth"), ("level", "truth/level"), ("beta_T", "truth/beta_T"))),
+        for buf, cols in ((self._tbuf, (("state", "state/truth"), ("level", "truth/level"), ("beta_T", "truth/beta_T"),
+                                        ("h_over_R", "submergence/true"))),
                           (self._rbuf, (("state", "state/truth"),))):
             if buf["seq"]:
                 cat = {k: np.concatenate(v) for k, v in buf.items()}
@@ -225,7 +241,8 @@ class ThrusterRecording:
             b = self._buf[:self._nbuf]
             wall = b[:, 2].astype(np.int64) + (time.time_ns() - time.monotonic_ns())
             self.recorder.log_rows(b[:, 0].astype(np.int64), b[:, 1],
-                                   {self._key(k): b[:, j] for j, k in enumerate(LOG_COLUMNS) if j >= 3}, wall_ns=wall)
+                                   {self._key(k): b[:, j] for j, k in enumerate(LOG_COLUMNS + tuple(self._fc_keys))
+                                    if j >= 3}, wall_ns=wall)
             self._nbuf = 0
         self._flush_lanes()
         self._flush_truth()

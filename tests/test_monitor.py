@@ -345,6 +345,9 @@ def test_the_model_follows_the_stream_and_an_mru_dropout(endpoint, tmp_path):
     assert abs(p1["state_share"]["5"] - (3.0 + warm) / 10) < 0.002, p1["state_share"]
     assert abs(p2["state_share"]["5"] - warm / 10) < 0.002, p2["state_share"]
     info = summarize_files(recording_files(rrd))
+    for pod in ("pod1", "pod2"):        # the forecaster's h/R beside the simulator's (issue 19 item 3)
+        for e in ("submergence/true", "submergence/hR_fc0", "submergence/hR_fc1"):
+            assert f"/{pod}/{e}" in info["entities"] or f"/fantasy/{pod}/{e}" in info["entities"], (e, list(info["entities"]))
     texts = [ev["text"] for ev in info["events"]]
     assert any(t.startswith("MRU channel lost at seq 3000") and "drive-only model models/broad.ubj" in t for t in texts)
     assert "broad-motion.ubj when it carries the MRU channel" in info["properties"]["model"]["chosen"]

@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -42,7 +43,7 @@ from monitor.thruster import Monitor, ring_write  # noqa: F401
 log = logging.getLogger("propvent.monitor")
 
 
-def run(a, prep: Prepared | None = None) -> dict:
+def run(a, prep: Prepared | None = None, report=None) -> dict:
     """The Zenoh loop. One Monitor per thruster, one incarnation id per process; stops on a signal,
     --duration or (if given) --idle-timeout, never because the plant or the router went away.
     prep: what was prepared before (a supervisor's copy); None: prepared here."""
@@ -300,11 +301,6 @@ def run(a, prep: Prepared | None = None) -> dict:
         summary["heartbeats_withheld"] = heartbeat.withheld
         summary["heartbeat_longest_gap_s"] = round(heartbeat.longest_gap_s, 4)
         summary["loop_stalls_s"] = [round(x, 3) for x in loop_stalls[:100]]
-        for t in tokens:
-            t.undeclare()
-        for s in subs:
-            s.undeclare()
-        session.close()
         if rec is not None:
             where = config.shown(rec.target) if a.rerun else None
             for m, s in zip(mons, summaries_of(summary, names)):
@@ -319,7 +315,35 @@ def run(a, prep: Prepared | None = None) -> dict:
             tmp = f"{a.summary_json}.tmp"
             Path(tmp).write_text(json.dumps(summary, indent=1))
             os.replace(tmp, a.summary_json)
+        if report is not None:
+            report(summary)
+        # the run's results are out (recording closed, summaries written) before Zenoh's teardown, which
+        # has hung here now and then (about one stop in four on the loaded VM); it gets a bounded time
+        close_bounded(tokens + subs, session, float(prep.rt["monitor"]["teardown_timeout"]))
     return summary
+
+
+def close_bounded(entities, session, timeout: float) -> None:
+    """Undeclare `entities` and close `session`; if that has not finished within `timeout` s, log every
+    thread's stack (where it hangs) and end the process with status 0: nothing is left to lose, and a
+    supervisor or the caller would otherwise wait for ever."""
+    import faulthandler
+    import sys
+    import threading
+    done = threading.Event()
+
+    def guard():
+        if not done.wait(timeout):
+            log.error("Zenoh teardown still running after %.0f s (the summary and recording are written): "
+                      "exiting; every thread's stack follows", timeout)
+            faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+            sys.stderr.flush()
+            os._exit(0)
+    threading.Thread(target=guard, name="teardown-guard", daemon=True).start()
+    for e in entities:
+        e.undeclare()
+    session.close()
+    done.set()
 
 
 def main(a) -> int:
@@ -329,12 +353,15 @@ def main(a) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s monitor %(levelname)s %(message)s")
     prep = Prepared(a)
 
-    def serve() -> int:
-        summary = run(a, prep)
+    def report(summary) -> None:          # before the Zenoh teardown (run's close_bounded)
         if a.json != "-":
             print(human_summary(summary), flush=True)
         if a.json:
             config.write_json(a.json, {"monitor": summary})
+        sys.stdout.flush()
+
+    def serve() -> int:
+        run(a, prep, report)
         return 0
     if not getattr(a, "supervise", False):
         return serve()

@@ -600,3 +600,25 @@ def test_a_stream_at_another_rate_than_the_models_is_refused(small_model):
     assert mon.counts["wrong_rate"] == 5 and mon.counts["samples"] == 0 and mon.plant_sid is None
     mon.process(wire.encode_motor(SID + 1, 0, 0, 1_000_000, 0.0, "normal", x))
     assert mon.counts["samples"] == 1
+
+
+def test_a_hung_zenoh_teardown_ends_the_monitor_after_its_results(tmp_path):
+    """The monitor's Zenoh teardown (undeclares, session close) has hung now and then on the loaded VM;
+    run's results are written before it, and live.close_bounded ends the process (status 0) with every
+    thread's stack logged once the teardown outlives its timeout. A real session; an entity whose undeclare
+    never returns stands in for the hang, in a child process (the guard ends its process)."""
+    code = ("import time, logging\n"
+            "from core import net\n"
+            "from monitor.live import close_bounded\n"
+            "logging.basicConfig()\n"
+            "class Stuck:\n"
+            "    def undeclare(self):\n"
+            "        time.sleep(60)\n"
+            "s = net.open_session()\n"
+            "close_bounded([Stuck()], s, 1.0)\n"
+            "print('not reached')\n")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "not reached" not in r.stdout, (r.returncode, r.stderr[-2000:])
+    assert time.monotonic() - t0 < 30
+    assert "Zenoh teardown still running" in r.stderr and "undeclare" in r.stderr, r.stderr[-2000:]

@@ -132,6 +132,7 @@ class RealtimePlant:
         # watchdog passes come every batch; one this much later than that follows a stall of this process
         self._watch_ns, self._last_stall = None, (0, 0)
         self._stall_ns = int(self.batch * 1e9 / rate + self.hb_timeout_ns / 3)
+        self._stall_grace_ns = int(float(wd["stall_grace"]) * 1e9)
         self.applied: collections.deque = collections.deque(maxlen=1000)      # (sid, seq, sample_seq) applied
         self.summary_json = None
         self._stop = False
@@ -150,13 +151,17 @@ class RealtimePlant:
 
     # --- watchdog --------------------------------------------------------------------------------
     def _watchdog(self, now: int) -> None:
-        # a pass that comes late follows a stall of this process (a loaded host): counted, and named in a
-        # fail-safe's log line, so a silence can be told from the drive's own stall (issue 20 item 4)
+        # a pass that comes late follows a stall of this process (a loaded host): counted, named in a
+        # fail-safe's log line, and no silence is judged for `stall_grace` after it: the heartbeats that
+        # came meanwhile may still be in the transport's threads, stopped too and racing this loop on
+        # waking (a drive SIGSTOPped 0.4 s fell back on them in one of three runs of tests/test_publisher.py
+        # without it). An alarm or a token gone still falls back at once (issue 20 item 4)
         gap = now - (self._watch_ns or now)
         self._watch_ns = now
         if gap > self._stall_ns:
             self.stats["stalled_passes"] += 1
             self._last_stall = (now, gap)
+        judge_silence = now - self._last_stall[0] >= self._stall_grace_ns if self._last_stall[0] else True
         for k in range(self.k):
             w = self.watch[k]
             alarms0 = w.alarms
@@ -177,6 +182,8 @@ class RealtimePlant:
                     self.last_applied[k] = (-1, -1)
             ok, why, since = w.status(now)
             self._count_alarms(k, alarms0)
+            if not ok and not judge_silence and why.startswith("heartbeat silent"):
+                continue                             # judged once the grace after this loop's stall is over
             if self.obeying[k] and not ok:
                 self.obeying[k] = False
                 delay_ms = max(0.0, (now - since) / 1e6)

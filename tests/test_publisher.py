@@ -277,9 +277,10 @@ def test_the_drive_knows_its_monitor(tmp_path, endpoint):
 
 def test_a_stalled_drive_loop_does_not_fall_back_on_heartbeats_it_slept_through(secured):
     """Issue 20 item 4: on a loaded host the drive's own process can be descheduled longer than the
-    heartbeat timeout. The heartbeats that come meanwhile wait in Zenoh's ring, which its own threads
-    fill, so the first pass after waking sees them. SIGSTOP the real plant process for 0.4 s beside a
-    live monitor: no fail-safe, the stall counted. Then the monitor really goes: the drive falls back."""
+    heartbeat timeout. The heartbeats that came meanwhile wait in Zenoh's ring, filled by its own threads,
+    which race the drive's loop on waking: the loop judges no silence for [watchdog] stall_grace after a
+    stall of its own. SIGSTOP the real plant process for 0.4 s beside a live monitor: no fail-safe, the
+    stall counted. Then the monitor really goes: the drive falls back."""
     import os
     import signal
     endpoint, creds = secured
@@ -307,6 +308,9 @@ def test_a_stalled_drive_loop_does_not_fall_back_on_heartbeats_it_slept_through(
         fs = watch.mode_after(t_gone, "normal")
         assert fs is not None and fs < 0.5, fs
     finally:
+        mon.run = False
+        if mon.thread is not None:
+            mon.thread.join()
         mon.close()
         watch.close()
         out, err = proc.communicate(timeout=40)

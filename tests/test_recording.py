@@ -139,14 +139,22 @@ def test_review_cli(recording, tmp_path, capsys, monkeypatch):
 
 def test_review_of_a_truncated_recording_says_why_in_one_line(recording, tmp_path):
     """Issue 20 item 5: Rerun's no-footer warning used to print with a stray source line."""
-    bad = tmp_path / "cut.rrd"
     data = recording.read_bytes()
-    bad.write_bytes(data[:len(data) // 2])
-    r = subprocess.run([sys.executable, "-m", "propvent.cli", "review", str(bad), "--summary"], capture_output=True,
-                       text=True, timeout=120)
-    assert r.returncode == 2
-    lines = r.stderr.splitlines()
-    assert len(lines) == 2 and lines[0].startswith("propvent review: cannot read") and "salvage" in lines[1], r.stderr
+    torn = 0
+    # two cuts 8 bytes apart: a cut that happens to fall between two messages leaves a readable prefix,
+    # but two cuts that close cannot both do so
+    for cut in (len(data) // 2, len(data) // 2 + 8):
+        bad = tmp_path / f"cut{cut}.rrd"
+        bad.write_bytes(data[:cut])
+        r = subprocess.run([sys.executable, "-m", "propvent.cli", "review", str(bad), "--summary"], capture_output=True,
+                           text=True, timeout=120)
+        if r.returncode == 0:
+            continue
+        torn += 1
+        assert r.returncode == 2
+        lines = r.stderr.splitlines()
+        assert len(lines) == 2 and lines[0].startswith("propvent review: cannot read") and "salvage" in lines[1], r.stderr
+    assert torn >= 1
 
 
 def test_spawn_without_display_fails_fast(monkeypatch):

@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from core.wire import MRU_FIELDS
 from chain import drive
 from chain.stages import design_kalman
 
@@ -17,8 +18,8 @@ from chain.stages import design_kalman
 # optional motion reference unit's two channels (the wire's `mru` field): vertical acceleration at the
 # stern [m/s^2, z up] and pitch rate [rad/s, bow-up positive] (0 when absent: only the MRU variants'
 # stages read them, and a model records which inputs it needs)
-INPUTS = ("i_a", "i_b", "i_c", "speed_rpm", "drive_mode", "acc_z_stern", "pitch_rate")
-OPTIONAL_INPUTS = ("acc_z_stern", "pitch_rate")
+OPTIONAL_INPUTS = MRU_FIELDS
+INPUTS = ("i_a", "i_b", "i_c", "speed_rpm", "drive_mode") + OPTIONAL_INPUTS
 
 PAPER_FEATURES = ("omega", "domega", "i_rms", "di_rms", "mode")
 

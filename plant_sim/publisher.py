@@ -330,7 +330,7 @@ class RealtimePlant:
             out = self.plant.step(m)
             x = np.concatenate([out["i_abc"], out["speed_rpm"][:, :, None]], axis=2)   # (K, m, 4)
             send_mru = self.mru and (self.mru_until is None or i < self.mru_until)
-            mru = np.stack([out["acc_z_stern"], out["pitch_rate"]], axis=2) if send_mru else None   # (K, m, 2)
+            mru = np.stack([out[c] for c in wire.MRU_FIELDS], axis=2) if send_mru else None   # (K, m, 2)
             t_first = t0 + int(i * period_ns)
             motor = [wire.encode_motor(self.sid[k], i, t_first, self._wire_period, float(out["t_sim"][k, 0]),
                                        MODES[int(self.plant.target[k])], x[k], None if mru is None else mru[k])

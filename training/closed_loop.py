@@ -78,6 +78,7 @@ import numpy as np
 
 from core.constants import KN
 from core.series import full_events, ineffective_switches, late_events, lead_lag, missed_events, switch_onsets
+from core.wire import MRU_FIELDS
 
 STRATEGIES = ("never", "identify", "observer", "predict", "horizon", "oracle")
 CLASSIFIER_STRATEGIES = ("identify", "predict", "horizon")   # run once per feature set (--variants)
@@ -307,7 +308,7 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
         if dets is not None:
             # applied[c]: the mode the drive runs in during this block
             blk = (out["i_abc"], out["speed_rpm"], np.repeat(np.array(applied)[:, None], m, axis=1),
-                   np.stack([out["acc_z_stern"], out["pitch_rate"]], axis=2))
+                   np.stack([out[c] for c in MRU_FIELDS], axis=2))
             if done < w0:          # --warmup: only the pipelines run (they settle), nothing is decided
                 F = features_block(dets, *blk, classify=False)[0] if bank is not None else None
             else:

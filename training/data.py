@@ -17,6 +17,7 @@ from chain.pipeline import FeaturePipeline, PipelineSettings
 from chain.stages import mode_values
 from plant_sim.dataset import read_condition
 from core import config
+from core.wire import MRU_FIELDS
 
 
 def training_config() -> dict:
@@ -89,11 +90,11 @@ def stream_mru(cols: dict, settings: PipelineSettings):
     field carries them, when the settings read them; else None."""
     if not settings.inputs:
         return None
-    missing = [c for c in ("acc_z_stern", "pitch_rate") if c not in cols]
+    missing = [c for c in MRU_FIELDS if c not in cols]
     if missing:
         raise ValueError(f"the {settings.variant} pipeline needs the dataset columns {missing}: regenerate the data "
                          "with `propvent dataset`")
-    return np.column_stack([cols["acc_z_stern"], cols["pitch_rate"]])
+    return np.column_stack([cols[c] for c in MRU_FIELDS])
 
 
 def stream_rows(cols: dict, settings: PipelineSettings, train_rate: float, warmup: float, cond_no: int, sea: str,

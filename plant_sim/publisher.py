@@ -161,7 +161,7 @@ class RealtimePlant:
         if gap > self._stall_ns:
             self.stats["stalled_passes"] += 1
             self._last_stall = (now, gap)
-        judge_silence = now - self._last_stall[0] >= self._stall_grace_ns if self._last_stall[0] else True
+        judge_silence = now - self._last_stall[0] >= self._stall_grace_ns     # (0, 0): no stall yet
         for k in range(self.k):
             w = self.watch[k]
             alarms0 = w.alarms
@@ -180,9 +180,9 @@ class RealtimePlant:
                     if old is not None:
                         log.info("%s: monitor incarnation %d replaces %d", self.names[k], m["sid"], old)
                     self.last_applied[k] = (-1, -1)
-            ok, why, since = w.status(now)
+            ok, why, since = w.status(now, judge_silence)
             self._count_alarms(k, alarms0)
-            if not ok and not judge_silence and why.startswith("heartbeat silent"):
+            if ok is None:
                 continue                             # judged once the grace after this loop's stall is over
             if self.obeying[k] and not ok:
                 self.obeying[k] = False

@@ -90,8 +90,10 @@ class MonitorWatch:
     def alarmed(self, now: int) -> bool:
         return now < self.alarm_until
 
-    def status(self, now: int) -> tuple[bool, str, int]:
-        """(obey?, why not, since when): the reason and the time the doubt began (for the detection delay)."""
+    def status(self, now: int, judge_silence: bool = True) -> tuple[bool | None, str, int]:
+        """(obey?, why not, since when): the reason and the time the doubt began (for the detection delay).
+        judge_silence False (the drive's own loop has just stalled): a heartbeat silence is no verdict yet,
+        obey is None (neither fall back nor obey again); an alarm or a token gone still is."""
         for s, t in list(self.others.items()):
             if now - t > self.hb_timeout_ns:
                 del self.others[s]
@@ -104,5 +106,7 @@ class MonitorWatch:
         if self.sid is None or self.sid not in self.tokens.values():
             return False, "liveliness token gone", self.token_gone_ns
         if now - self.hb_ns > self.hb_timeout_ns:
+            if not judge_silence:
+                return None, "", 0
             return False, f"heartbeat silent for {(now - self.hb_ns) / 1e6:.0f} ms", self.hb_ns + self.hb_timeout_ns
         return True, "", 0

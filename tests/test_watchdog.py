@@ -17,9 +17,11 @@ def test_one_incarnation_obeyed_and_a_restart_adopted():
     w.token(TOK + "11", True, 0)
     assert w.heartbeat(11, 1, 1 * MS) and w.status(2 * MS)[0]
     assert w.status(200 * MS) == (False, "heartbeat silent for 199 ms", 151 * MS)
+    assert w.status(200 * MS, judge_silence=False) == (None, "", 0)      # the drive's own stall: no verdict yet
     w.heartbeat(11, 2, 210 * MS)
     w.token(TOK + "11", False, 220 * MS)                 # the old one died: its token went
     assert w.status(221 * MS)[1] == "liveliness token gone"
+    assert w.status(400 * MS, judge_silence=False)[:2] == (False, "liveliness token gone")   # never waits
     w.token(TOK + "12", True, 300 * MS)
     assert w.heartbeat(12, 1, 301 * MS) and w.status(302 * MS)[0] and w.alarms == 0
 

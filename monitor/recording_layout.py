@@ -8,6 +8,7 @@ import os
 import numpy as np
 
 from core import constants
+from chain.features import forecast_names
 from core.constants import STATE_SHORT
 
 
@@ -98,10 +99,10 @@ def default_blueprint(roots=("",)):
                          *panels)
 
 
-def series_styles(forecasts=()) -> dict:
+def series_styles(forecast_horizons=()) -> dict:
     """Static styles of the monitor's series, keyed by entity path under a thruster root: every
-    series named, and the state-valued ones coloured per state (STATE_COLORS). forecasts: the
-    forecaster's keys ("submergence/hR_fc1", ...) when the model has one."""
+    series named, and the state-valued ones coloured per state (STATE_COLORS). forecast_horizons: the
+    forecaster's horizons [s] (its series submergence/hR_fc<h>) when the model has one."""
     import rerun as rr
     lines = {
         "signals/i_a": ("i_a [A]", 0xE41A1CFF), "signals/i_b": ("i_b [A]", 0x377EB8FF),
@@ -117,9 +118,8 @@ def series_styles(forecasts=()) -> dict:
         "commands/mode": ("drive mode (0 normal, 1 adverse)", MODE_COLORS["adverse"]),
         "latency/end_to_end_us": ("end to end latency [us]", None),
     }
-    for key in forecasts:
-        h = float(key.rsplit("hR_fc", 1)[1])
-        lines[key] = (f"h/R forecast {'now' if h == 0 else f'+{h:g} s'}", None)
+    for h, name in zip(forecast_horizons, forecast_names(forecast_horizons)):
+        lines[f"submergence/{name}"] = (f"h/R forecast {'now' if h == 0 else f'+{h:g} s'}", None)
     out = {}
     for key, (name, color) in lines.items():
         out[key] = rr.SeriesLines(names=name, colors=color) if color is not None else rr.SeriesLines(names=name)

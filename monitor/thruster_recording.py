@@ -28,8 +28,9 @@ class ThrusterRecording:
     def _init_recording(self, entity: str) -> None:
         self.recorder = None
         # the h/R forecaster's outputs, when the model has one, beside the true h/R (issue 19 item 3)
-        fc = self.settings.forecast
-        self._fc_keys = [f"submergence/{n}" for n in forecast_names(fc["horizons"])] if fc else []
+        self._fc_horizons = list(self.settings.forecast["horizons"]) if self.settings.forecast else []
+        self._fc_names = forecast_names(self._fc_horizons)                  # features hR_fc<h>
+        self._fc_keys = [f"submergence/{n}" for n in self._fc_names]
         self._fc_of = (None, [])            # (settings, feature indices of the forecasts) of the running chain
         self._buf = np.empty((LOG_BATCH, len(LOG_COLUMNS) + len(self._fc_keys)))  # one row per sample, flushed in batches
         self._nbuf = 0
@@ -66,8 +67,7 @@ class ThrusterRecording:
         """Where the running chain's features hold the forecasts this recording logs (-1: not in them)."""
         if self._fc_of[0] is not self.settings:
             names = list(self.settings.feature_names)
-            self._fc_of = (self.settings, [names.index(k.split("/")[1]) if k.split("/")[1] in names else -1
-                                           for k in self._fc_keys])
+            self._fc_of = (self.settings, [names.index(n) if n in names else -1 for n in self._fc_names])
         return self._fc_of[1]
 
     def attach_recorder(self, recorder, entity: str | None = None) -> None:
@@ -78,7 +78,7 @@ class ThrusterRecording:
         if entity is not None:
             self.entity = entity
         self._keys = {}
-        for key, arch in series_styles(self._fc_keys).items():
+        for key, arch in series_styles(self._fc_horizons).items():
             recorder.log_static(self._key(key), arch)
 
     def _key(self, key: str) -> str:

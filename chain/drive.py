@@ -103,13 +103,9 @@ def drive_model(plant: dict, torque_loss: dict) -> dict:
     model's manifest): `drive_constants`, with the advance-ratio range and the orbital inflow per metre
     of configs/pipeline.toml [torque_loss]."""
     c = drive_constants(plant)
-    out = {k: c[k] for k in ("k_t", "Is", "k_omega", "rho", "D", "kq_coeffs")}
-    out.update({"J_lo": float(torque_loss["J_range"][0]), "J_hi": float(torque_loss["J_range"][1]),
-                "va_nominal": c["va_nominal"],
-                "orbital_per_m": float(orbital_inflow_per_metre(float(torque_loss["orbital_period"]),
-                                                                plant["ship"]["shaft_depth"], plant["environment"]["g"])),
-                "h0": c["h0"], "R": c["R"]})
-    return out
+    return {**c, "J_lo": float(torque_loss["J_range"][0]), "J_hi": float(torque_loss["J_range"][1]),
+            "orbital_per_m": float(orbital_inflow_per_metre(float(torque_loss["orbital_period"]), c["h0"],
+                                                            plant["environment"]["g"]))}
 
 
 # which of drive_model's values are computed (a relative tolerance when a manifest is checked) and which

@@ -15,7 +15,7 @@ Physics (SI; sign conventions: z up, torque and speed positive ahead):
 - `wave_elevation_estimate`: the wave part of the inflow of eq. (11), V_a - u0 (1 - w), divided by
   the orbital velocity per metre of elevation at the shaft depth: the local wave elevation. In head
   seas the inflow is in phase with the elevation (plant_sim/physics.py wave_inflow_amplitude);
-- `washout_double_integrator`: stern heave from the MRU's vertical acceleration through
+- `washout_biquads`: stern heave from the MRU's vertical acceleration through
   z'' + 2 zeta w0 z' + w0^2 z = a (bilinear biquad), so a constant bias and the drift of a double
   integral wash out (w0 well below the 0.3-0.9 rad/s encounter frequencies);
 - `submergence_estimate`: h = h0 + zeta_p - z_stern (plant_sim/physics.py propeller_submergence, with the

@@ -4,7 +4,8 @@ that works unchanged on Python floats and on numpy arrays (`kalman_step`, `order
 bit-for-bit equal; chain/features.py holds the further stages).
 
 Stages. The pipeline is a chain of `Stage`s over named signals. The raw inputs are ``i_a``, ``i_b``,
-``i_c`` [A], ``speed_rpm`` and ``drive_mode`` ("normal"/"adverse" or 0/1); each stage reads named
+``i_c`` [A], ``speed_rpm``, ``drive_mode`` ("normal"/"adverse" or 0/1) and the MRU's ``acc_z_stern``,
+``pitch_rate`` (0 without it; chain/pipeline_settings.py INPUTS); each stage reads named
 signals and adds its own outputs; the features are the signals named in
 `PipelineSettings.feature_names`. A stage holds the state of all K thrusters of a bank and has:
 - ``step(k, *x) -> tuple``: one sample of thruster k, floats in, floats out;

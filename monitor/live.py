@@ -319,7 +319,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
             report(summary)
         # the run's results are out (recording closed, summaries written) before Zenoh's teardown, which
         # has hung here now and then (about one stop in four on the loaded VM); it gets a bounded time
-        close_bounded(tokens + subs, session, float(prep.rt["monitor"]["teardown_timeout"]))
+        close_bounded(tokens + subs, session, float(mcfg["teardown_timeout"]))
     return summary
 
 
@@ -328,7 +328,6 @@ def close_bounded(entities, session, timeout: float) -> None:
     thread's stack (where it hangs) and end the process with status 0: nothing is left to lose, and a
     supervisor or the caller would otherwise wait for ever."""
     import faulthandler
-    import sys
     import threading
     done = threading.Event()
 

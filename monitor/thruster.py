@@ -314,7 +314,7 @@ class Monitor(TruthScoring, ThrusterRecording):
 
     def _one_sample(self, m: wire.Motor):
         """`features` of a one-sample message on the per-sample path: plain floats, no numpy (bit-for-bit
-        the block path's numbers, monitor/pipeline.py)."""
+        the block path's numbers, chain/pipeline.py)."""
         a, b, c, w = m.rows[0]
         return self.det.one((a, b, c), w, m.mode, m.mru[0] if m.mru is not None else NO_MRU)
 

@@ -1,5 +1,5 @@
 """How one monitor process receives: the Zenoh inboxes (`CallbackInbox` for receive = "block",
-`ChannelInbox` for "spin", `INBOXES` by name) and what one wake-up brought (`handle_items`): the
+`PollInbox` for "poll", `ChannelInbox` for "spin", `INBOXES` by name) and what one wake-up brought (`handle_items`): the
 motor messages of all its thrusters checked in arrival order, their samples through the detectors
 as one block per bank and model chain (`features_of`), then the truth messages."""
 from __future__ import annotations
@@ -133,4 +133,48 @@ class ChannelInbox:
     get_nowait = get
 
 
-INBOXES = {"block": CallbackInbox, "spin": ChannelInbox}
+class PollInbox:
+    """receive = "poll": one Zenoh ring channel per key, filled by Zenoh's own threads with no Python
+    callback, drained by the loop; when every channel is empty `get` sleeps `wait` s and looks once more.
+    A flood then costs the loop's thread a peek per message instead of costing every thread the
+    interpreter lock 20,000 times a second (a callback per message: the loop stalled 0.7 s on the loaded
+    drill). A full ring drops its oldest message (counted as lost by the sequence numbers)."""
+
+    def __init__(self, session, routes, capacity=16384, wait=0.001, admit=None, drain=4096):
+        import zenoh
+        self.admit, self.wait, self.drain = admit, wait, drain
+        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity)) for key, _ in routes]
+        self._polls = [(kind, sub.try_recv) for (_, kind), sub in zip(routes, self.subscribers)]
+        self._next = 0
+
+    def get_nowait(self):
+        """The next admitted message of any key (round-robin), or None; at most `drain` flooded ones are
+        dropped per call, so the loop keeps coming round during a flood."""
+        n, dropped = len(self._polls), 0
+        j = 0
+        while j < n:
+            i = (self._next + j) % n
+            kind, try_recv = self._polls[i]
+            s = try_recv()
+            if s is None:
+                j += 1
+                continue
+            key, b = str(s.key_expr), s.payload.to_bytes()
+            if kind == 0 and self.admit is not None and not self.admit(key, b, time.monotonic_ns()):
+                dropped += 1
+                if dropped >= self.drain:
+                    return None
+                continue
+            self._next = (i + 1) % n
+            return kind, key, b
+        return None
+
+    def get(self):
+        item = self.get_nowait()
+        if item is None:
+            time.sleep(self.wait)
+            item = self.get_nowait()
+        return item
+
+
+INBOXES = {"block": CallbackInbox, "poll": PollInbox, "spin": ChannelInbox}

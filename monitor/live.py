@@ -13,7 +13,10 @@ Service: the monitor outlives the plant and the router (Zenoh reconnects; a sile
 its thruster, which then waits), stops only on SIGINT/SIGTERM or --duration, and then flushes its
 recording. A status line every `status_every` s; a human summary at the end (--json FILE: also as JSON; --json -: one JSON line instead).
 
-Two ways to receive (configs/runtime.toml [monitor] receive, or --receive):
+Three ways to receive (configs/runtime.toml [monitor] receive, or --receive; monitor/inbox.py):
+- "poll" (the default): Zenoh's own ring queues, no Python callback; the loop drains them and sleeps
+  [monitor] poll_wait when they are empty. A flood then costs the loop a peek per message, and no
+  thread takes the interpreter lock from it (docs/results.md, the loaded drill).
 - "block": Zenoh callbacks only queue the bytes and the loop waits on that queue; CPU in proportion
   to the load (cold caches after each sleep, docs/results.md "Real time: latency, throughput and the simulator").
 - "spin": the loop polls Zenoh's FIFO channels without sleeping: the shortest latency, one busy core.
@@ -142,9 +145,11 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
         heartbeat.stop()
         session.close()
         raise
-    inbox = INBOXES[a.receive](session, [(wire.key(a.prefix, a.vessel, chunk, t), kind)
-                                         for kind, t in ((0, "motor"), (1, "truth"))], wait=min(0.02, hb_period / 2),
-                                admit=flood.admit)
+    routes = [(wire.key(a.prefix, a.vessel, chunk, t), kind) for kind, t in ((0, "motor"), (1, "truth"))]
+    if a.receive == "poll":
+        inbox = INBOXES["poll"](session, routes, int(mcfg["poll_capacity"]), float(mcfg["poll_wait"]), flood.admit)
+    else:
+        inbox = INBOXES[a.receive](session, routes, wait=min(0.02, hb_period / 2), admit=flood.admit)
     subs = list(inbox.subscribers)
     plant_gone: collections.deque = collections.deque(maxlen=1000)
 

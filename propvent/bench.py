@@ -1,6 +1,6 @@
 """`propvent bench`: end-to-end latency and cost of the live monitor, beside a bare Zenoh echo.
 
-For every rate, receive mode (`block`, `spin`) and thruster count: the simulator (pinned to core 0) and the monitor (core 1) run as
+For every rate, receive mode (`block`, `poll`, `spin`) and thruster count: the simulator (pinned to core 0) and the monitor (core 1) run as
 separate processes over Zenoh on loopback. Measured, all from each sample's *scheduled* time
 (CLOCK_MONOTONIC, one machine, so no coordinated omission):
 - latency to the monitor's output (the monitor's own clock when its output for the sample is out);
@@ -285,12 +285,16 @@ def _echo(ep, timeout, receive, out):
     sub = session.declare_subscriber("propvent/bench/ping")
     pub = session.declare_publisher("propvent/bench/pong")
     one_way = []
+    poll_wait = float(config.load("runtime.toml")["monitor"]["poll_wait"])
     cpu0, t0 = time.process_time(), time.monotonic()
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if receive == "spin":
             while (s := sub.try_recv()) is None:
                 pass
+        elif receive == "poll":        # as monitor/inbox.py PollInbox: sleep poll_wait while the queue is empty
+            while (s := sub.try_recv()) is None:
+                time.sleep(poll_wait)
         else:
             s = sub.recv()
         b = s.payload.to_bytes()

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core import realtime
+from core import config, realtime
 
 
 # The issue's three ratio targets (issue 18), each at its shape (rate Hz, thrusters, batch).
@@ -21,12 +21,14 @@ TARGETS = (
 
 def _judged_run(runs, shape):
     """The run a target is judged on: its own shape if measured, else the run of the same rate and
-    batch with the nearest thruster count (a stand-in); `block` receive before `spin`."""
+    batch with the nearest thruster count (a stand-in); the configured receive mode ([monitor] receive,
+    what the monitor runs by default) before the others."""
     rate, k, batch = shape
     same = [r for r in runs if r["rate_hz"] == rate and r["batch"] == batch]
     if not same:
         return None
-    return min(same, key=lambda r: (abs(r["thrusters"] - k), -r["thrusters"], r["receive"] != "block"))
+    default = config.load("runtime.toml")["monitor"]["receive"]
+    return min(same, key=lambda r: (abs(r["thrusters"] - k), -r["thrusters"], r["receive"] != default))
 
 
 def ratio_targets(runs, echoes) -> list[dict]:
@@ -80,7 +82,8 @@ def markdown(res) -> str:
     lines = ["# propvent latency benchmark", "",
              f"Machine: {res['machine']}. Command: `{res['command']}`. Duration {res['duration_s']:g} s per run. "
              "All latencies from each sample's scheduled time; p50 / p99 in microseconds. `receive`: how the "
-             "monitor (and the echo) receive, `block` (wait) or `spin` (poll without sleeping, one busy core).", "",
+             "monitor (and the echo) receive: `block` (a callback per message wakes it), `poll` (Zenoh's queues, "
+             "a sleep of [monitor] poll_wait when empty) or `spin` (poll without sleeping, one busy core).", "",
              *([f"**Real time:** {realtime.verdict(res['not_real_time'], res['load_average']['end'] or [])} (load "
                 f"average at the start: {realtime.load_text(res['load_average']['start'] or [])})", ""]
                if "not_real_time" in res else []),

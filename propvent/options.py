@@ -335,8 +335,10 @@ def monitor(p, rt):
                    help="prepare once (model, classifier, filters), then fork each monitor incarnation from this process "
                         "and restart a dead one at once: ~0.2 s to the first heartbeat instead of a cold start's 3-9 s "
                         "(monitor/supervisor.py; for deployments and the drill)")
-    p.add_argument("--receive", choices=("block", "spin"), default=rt["monitor"]["receive"],
-                   help="block: wait for samples; spin: poll without sleeping (lowest latency, one busy core)")
+    p.add_argument("--receive", choices=("block", "poll", "spin"), default=rt["monitor"]["receive"],
+                   help="block: a Zenoh callback per message wakes the loop; poll: Zenoh's own queues, drained by the "
+                        "loop, which sleeps [monitor] poll_wait when they are empty (no callback: a flood cannot take "
+                        "the interpreter lock); spin: poll without sleeping (lowest latency, one busy core)")
     p.add_argument("--rerun-decimate", type=positive_int, default=rt["monitor"]["recording_decimate"], metavar="K",
                    help="record every K-th sample of the dense series [samples] (events, commands and state changes "
                         "always; configs/runtime.toml [monitor] recording_decimate)")
@@ -375,7 +377,7 @@ def bench(p, rt):
     p.add_argument("--duration", type=positive_float, default=20.0, help="seconds per run [s]")
     p.add_argument("--echo-duration", type=positive_float, default=None,
                    help="seconds of the bare Zenoh echo baseline [s] (default: --duration)")
-    p.add_argument("--receive", default="block,spin", help="monitor receive modes to measure, comma list of block, spin")
+    p.add_argument("--receive", default="poll,block,spin", help="monitor receive modes to measure, comma list of block, poll, spin")
     p.add_argument("--batch", type=positive_list(positive_int), default="",
                    help="samples per motor message, comma list (default: one message per ms)")
     p.add_argument("--input-cost", action=argparse.BooleanOptionalAction, default=True,

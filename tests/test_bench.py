@@ -6,12 +6,12 @@ from conftest import run_propvent
 
 def test_bench_writes_its_tables(small_model, tmp_path):
     out = tmp_path / "bench"
-    r = run_propvent("bench", "--rates", "1000", "--thrusters", "2", "--batch", "1,10", "--receive", "block,spin",
+    r = run_propvent("bench", "--rates", "1000", "--thrusters", "2", "--batch", "1,10", "--receive", "poll,spin",
                      "--duration", "2", "--echo-duration", "1", "--no-input-cost", "--model", str(small_model), "--out", str(out), timeout=600)
     res = json.loads((out / "bench.json").read_text())
-    assert [e["receive"] for e in res["echo"]] == ["block", "spin"]
+    assert [e["receive"] for e in res["echo"]] == ["poll", "spin"]
     assert [(x["receive"], x["thrusters"], x["batch"]) for x in res["runs"]] == [
-        ("block", 2, 1), ("block", 2, 10), ("spin", 2, 1), ("spin", 2, 10)]
+        ("poll", 2, 1), ("poll", 2, 10), ("spin", 2, 1), ("spin", 2, 10)]
     for run in res["runs"]:
         assert run["lost"] == 0 and run["missing"] == 0 and run["samples_received"] == 4000
         assert run["monitor_cpu_us_per_sample"] >= run["monitor_main_thread_cpu_us_per_sample"] > 0

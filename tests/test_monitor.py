@@ -202,7 +202,7 @@ def _wait(proc, timeout):
         return proc.communicate()
 
 
-@pytest.mark.parametrize("receive", ["block", "spin"])
+@pytest.mark.parametrize("receive", ["block", "poll", "spin"])
 def test_closed_loop_over_zenoh_with_recording(small_model, endpoint, tmp_path, receive):
     rrd = tmp_path / "run.rrd"
     mon = subprocess.Popen(propvent_cmd("monitor", "--model", str(small_model), "--strategy", "identify", "--listen",
@@ -622,3 +622,40 @@ def test_a_hung_zenoh_teardown_ends_the_monitor_after_its_results(tmp_path):
     assert r.returncode == 0 and "not reached" not in r.stdout, (r.returncode, r.stderr[-2000:])
     assert time.monotonic() - t0 < 30
     assert "Zenoh teardown still running" in r.stderr and "undeclare" in r.stderr, r.stderr[-2000:]
+
+
+def test_poll_inbox_serves_the_live_stream_through_a_flood():
+    """receive = "poll" (issue 20 item 3 on the loaded host): Zenoh's own ring queues, no Python callback
+    per message; a flood of a foreign stream id on the real key costs the loop a peek each and is
+    budgeted, the live stream's messages all come through in order, truth messages too."""
+    from core import net
+    from monitor.inbox import PollInbox
+    from monitor.stream_guard import FloodBudget, peek_sid as peek
+    key, tkey = "propvent/fantasy/pod1/motor", "propvent/fantasy/pod1/truth"
+    x = np.zeros((10, 4))
+    session = net.open_session()
+    try:
+        flood = FloodBudget({"flood_budget": 100.0, "flood_burst": 10.0})
+        flood.live[key] = 42
+        inbox = PollInbox(session, [(key, 0), (tkey, 1)], capacity=8192, wait=0.001, admit=flood.admit)
+        pub, tpub = session.declare_publisher(key), session.declare_publisher(tkey)
+        for i in range(50):
+            for j in range(40):
+                pub.put(wire.encode_motor(43, i * 40 + j, 0, 1_000_000, 0.0, "normal", x))
+            pub.put(wire.encode_motor(42, i * 10, 0, 1_000_000, 0.0, "normal", x))
+        tpub.put(b"truth")
+        got, deadline, quiet = [], time.monotonic() + 10.0, 0
+        while time.monotonic() < deadline and quiet < 100:     # until 0.1 s without a message
+            item = inbox.get()
+            quiet = 0 if item is not None else quiet + 1
+            if item is not None:
+                got.append(item)
+        real = [wire.decode_motor(b).seq for kind, _, b in got if kind == 0 and peek(b) == 42]
+        assert real == [i * 10 for i in range(50)]
+        assert [b for kind, _, b in got if kind == 1] == [b"truth"]
+        fake = sum(1 for kind, _, b in got if kind == 0 and peek(b) == 43)
+        assert 10 <= fake <= 20 and flood.dropped_of(key) == 2000 - fake
+        for s in inbox.subscribers:
+            s.undeclare()
+    finally:
+        session.close()

@@ -137,6 +137,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.ineffective = self.episodes_judged = 0
         self.truth_newest = -1
         self._warned = 0
+        self._mode_logs = 0
         self._init_recording(name if entity is None else entity)
         # the stream's own history (monitor/stream_guard.py); flood, flood_key: the process's FloodBudget
         self.guard = StreamGuard(self.rate, self.fallback, mcfg)
@@ -264,9 +265,16 @@ class Monitor(TruthScoring, ThrusterRecording):
             self._bad("missing_input", "the model's motion features need the stream's `mru` field (a motion "
                                        "reference unit); this stream has none")
             return
-        contests = self.guard.contests
+        contests, was = self.guard.contests, self.guard.mode
         self.guard.check_mode = self.publish_cmd is not None      # it commands the drive: it knows its modes
         v = self.guard.update(m, now)          # the stream's own history judges it (monitor/stream_guard.py)
+        if v.kind == "accept" and m.mode != was and self._mode_logs < 100:   # why a mode was believed, for review
+            self._mode_logs += 1
+            told = self.guard.cmd_ns.get(m.mode)
+            log.info("%s: the drive reports %s (was %s), %s", self.name, m.mode, was,
+                     "the fallback" if m.mode == self.fallback else
+                     f"commanded by this monitor {(now - told) / 1e9:.2f} s before" if told is not None else
+                     "never commanded by this monitor")
         if self.guard.contests > contests:
             self.counts["contested"] += 1
             log.warning("%s: plant stream %d CONTESTED (two histories on one stream id): no commands, no heartbeat "

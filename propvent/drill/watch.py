@@ -22,14 +22,17 @@ class Watch:
         self.motor = {n: None for n in names}       # (sid, newest seq, mode, t)
         self.head = {n: None for n in names}        # (t_ns, t_sim, period_ns) of the newest sample
         self.state = {n: None for n in names}       # (monitor sid, plant sid, t, the mode the monitor wants, sample seq)
-        self.wanted_adverse = {n: 0.0 for n in names}   # when a state last said the monitor wants adverse
+        # when a state or a command last said a monitor wants adverse: states are telemetry (decimated, and
+        # dropped where a link is congested), commands are not, and the monitor's guard judges a mode by them
+        self.wanted_adverse = {n: 0.0 for n in names}
         self.hb = None                              # (monitor sid, t)
         self.hb_first: dict = {}                    # monitor sid -> its first heartbeat's arrival
         self.decided: dict = {}                     # (monitor sid, thruster) -> its first state past the warm-up
         self.mode_changes: list = []                # (t, name, mode)
         self.lock = threading.Lock()
         self.subs = [session.declare_subscriber(wire.key(prefix, vessel, "*", t), cb) for t, cb in
-                     (("motor", self._on_motor), ("state", self._on_state), ("heartbeat", self._on_hb))]
+                     (("motor", self._on_motor), ("state", self._on_state), ("heartbeat", self._on_hb),
+                      ("cmd", self._on_cmd))]
         # the drive's tokens carry its stream ids: a new stream is adopted only once its token shows it
         self.subs.append(session.liveliness().declare_subscriber(wire.key(prefix, vessel, "*", "alive") + "/plant/*",
                                                                  self._on_token, history=True))
@@ -73,6 +76,14 @@ class Watch:
             self.decided.setdefault((st["sid"], n), t)
         if st["mode"] != "normal":
             self.wanted_adverse[n] = t
+
+    def _on_cmd(self, s):
+        try:
+            cmd = wire.decode_command(s.payload.to_bytes())
+        except wire.WireError:
+            return
+        if cmd["mode"] != "normal":
+            self.wanted_adverse[self._name(s)] = time.monotonic()
 
     def _on_hb(self, s):
         try:

@@ -140,7 +140,7 @@ class PollInbox:
     interpreter lock 20,000 times a second (a callback per message: the loop stalled 0.7 s on the loaded
     drill). A full ring drops its oldest message (counted as lost by the sequence numbers)."""
 
-    def __init__(self, session, routes, capacity=16384, wait=0.001, admit=None, drain=4096):
+    def __init__(self, session, routes, capacity, wait, admit=None, drain=4096):
         import zenoh
         self.admit, self.wait, self.drain = admit, wait, drain
         self.subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity)) for key, _ in routes]

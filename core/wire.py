@@ -259,6 +259,13 @@ class Motor:
     def array(self) -> np.ndarray:
         return np.frombuffer(self._x, "<f8").reshape(self.n, NCOL)
 
+    def tail(self, k: int) -> "Motor":
+        """The same message without its first k samples (0 < k < n): its seq, t_ns and t_sim move on k
+        periods (the monitor keeps the rest of a message whose first samples another already held)."""
+        p = self.period_ns
+        return Motor(self.sid, self.seq + k, self.n - k, self.t_ns + k * p, p, self.t_sim + k * p * 1e-9, self.mode,
+                     self.rows[k:], self._x[k * NCOL * 8:], None if self.mru is None else self.mru[k:])
+
 
 def encode_motor(sid: int, seq: int, t_ns: int, period_ns: int, t_sim: float, mode: str, x, mru=None) -> bytes:
     """x: (n, 4) array of i_a, i_b, i_c [A], speed_rpm [rpm] (or its float64 bytes); mru: optional

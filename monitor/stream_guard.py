@@ -15,6 +15,9 @@ mode, and when the monitor accepted it. A message is:
   does not move: the real samples after it are accepted as if it had never come, and statistics
   (latency, lost) never see it;
 - `replayed` (not after the newest) and `far_jump` (beyond the elapsed-time allowance) as before;
+- `overlap`: its first `gap` samples are already held (another message, say a lie that agrees with the
+  whole history, took the next sequence number first) and it goes on past the newest: the caller keeps
+  the rest (`Motor.tail`), so such a lie displaces only its own samples, with no gap and no re-warm;
 - `foreign_stream`: another stream id while the current one is live, or while no restart was seen;
 - `new_stream`: another stream id, adopted only once the current one has been silent for
   `stream_silence` *and* the drive's liveliness token shows a restart: a token `.../alive/plant/<sid>`
@@ -125,7 +128,7 @@ class StreamGuard:
 
     def update(self, m, now: int) -> Verdict:
         v = self._judge(m, now)
-        if v.kind not in ("accept", "new_stream"):
+        if v.kind not in ("accept", "new_stream", "overlap"):
             self.reject_ns = now
         return v
 
@@ -166,6 +169,8 @@ class StreamGuard:
             return Verdict("suspect", f"mode {m.mode}: the drive reported {self.mode} and was not told {m.mode} "
                                       f"within mode_window")
         if d <= 0:
+            if last > self.newest:       # it goes on past the newest: the rest continues the history
+                return Verdict("overlap", f"seq {first}..{self.newest} already held", self.newest - first + 1)
             self._follow(m, now)
             return Verdict("replayed", f"seq {first} not after {self.newest}")
         allowed = self.newest + self.jump_slack + int((now - self.recv_ns) * 1e-9 * self.rate * self.jump_tol)

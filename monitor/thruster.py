@@ -14,7 +14,8 @@ Hostile input changes nothing (docs/wire.md, "What a receiver does"):
   stream has been silent for `stream_silence`, resets a thruster's filters; a new sid while the
   current stream flows is "foreign_stream". Within a stream a sequence number is judged against the
   newest accepted one: not newer is "replayed", further ahead than the monitor's own elapsed time
-  allows is "far_jump"; neither resets anything or changes "lost";
+  allows is "far_jump"; neither resets anything or changes "lost"; a message whose first samples are
+  already held keeps the rest ("overlapped" counts the samples dropped);
 - truth and resolve ranges are clipped to the samples the monitor holds (ring buffers);
 - bad messages reach Rerun as counts per second (`input/bad/<kind>`), never one event each;
 - a command is only ever caused by a sample that was accepted.
@@ -115,7 +116,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.log_every = max(1, int(log_every if log_every is not None else mcfg["recording_decimate"]))
         self.counts = {"samples": 0, "messages": 0, "lost": 0, "gaps": 0, **dict.fromkeys(BAD, 0), "streams": 0,
                        "stream_ends": 0, "commands": 0, "resends": 0, "truth_messages": 0, "truth_early": 0,
-                       "contested": 0, "mru_dropouts": 0}
+                       "contested": 0, "mru_dropouts": 0, "overlapped": 0}
         # evaluation history in rings indexed by seq % H (bounded, O(1) per sample): valid for the
         # window newest - H + 1 .. newest of the current stream
         self.H = int(mcfg["history_samples"])
@@ -268,6 +269,10 @@ class Monitor(TruthScoring, ThrusterRecording):
         contests, was = self.guard.contests, self.guard.mode
         self.guard.check_mode = self.publish_cmd is not None      # it commands the drive: it knows its modes
         v = self.guard.update(m, now)          # the stream's own history judges it (monitor/stream_guard.py)
+        if v.kind == "overlap":                # its first samples already held: the rest continues the stream
+            self.counts["overlapped"] += v.gap
+            m = m.tail(v.gap)
+            v = self.guard.update(m, now)
         if v.kind == "accept" and m.mode != was and self._mode_logs < 100:   # why a mode was believed, for review
             self._mode_logs += 1
             told = self.guard.cmd_ns.get(m.mode)

@@ -659,3 +659,25 @@ def test_poll_inbox_serves_the_live_stream_through_a_flood():
             s.undeclare()
     finally:
         session.close()
+
+
+def test_a_plausible_lie_displaces_only_its_own_samples(small_model):
+    """A lie that agrees with the whole history (the next seq, the right times, a mode the monitor just
+    commanded) cannot be told from the drive; arriving before the real message it takes its seq. The real
+    message keeps the rest of its samples (`overlap`, Motor.tail): no gap, nothing lost, no re-warm of
+    the features (which a gap would cause: a liar could keep the monitor warming up, blind, for ever)."""
+    mon = Monitor(small_model, "identify", publish_cmd=[].append)
+    x = np.tile([812.5, -402.25, -410.0, 61.5], (10, 1))
+    t0 = 10 ** 12
+    for k in range(300):                                   # 3 s of 10-sample messages
+        mon.process(wire.encode_motor(SID, 10 * k, 10_000_000 * k, 1_000_000, k / 100, "normal", x),
+                    recv_ns=t0 + 10_000_000 * k + 9_000_000)
+    assert not mon.det.warming
+    s = 3000                                               # the lie at the next seq, just before the real one
+    mon.process(wire.pack(motor(s, t_ns=1_000_000 * s, t_sim=s / 1e3)), recv_ns=t0 + 2_999_500_000)
+    for k in range(300, 400):
+        mon.process(wire.encode_motor(SID, 10 * k, 10_000_000 * k, 1_000_000, k / 100, "normal", x),
+                    recv_ns=t0 + 10_000_000 * k + 9_000_000)
+    c = mon.counts
+    assert c["overlapped"] == 1 and c["lost"] == 0 and c["gaps"] == 0 and c["replayed"] == 0, c
+    assert c["samples"] == 4000 and not mon.det.warming and mon.newest == 3999

@@ -266,7 +266,7 @@ class Drill(Outages):
 
     def _lies(self, kind, cats, seconds):
         m0 = self._snapshot("monitor")
-        sent, i = 0, 0
+        sent, i, mode_lies = 0, 0, []
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             for n in self.names:
@@ -281,6 +281,8 @@ class Drill(Outages):
                         self.pub_plant[(n, "motor")].put(payload)
                         sent += 1
                         self._count(f"lie: {cat}")
+                        if cat == "mode_lie":
+                            mode_lies.append((n, time.monotonic()))
             i += 1
             time.sleep(0.05)
         self._sleep(1.5)
@@ -289,8 +291,12 @@ class Drill(Outages):
             self.notes.append(f"{kind} lies straddled a monitor restart: not counted")
             return
         d = {k: m1["counts"].get(k, 0) - m0["counts"].get(k, 0)
-             for k in ("suspect", "replayed", "far_jump", "foreign_stream", "lost", "contested", "stream_ends")}
-        self.lie_rounds.append({"kind": kind, "sent": sent, **d})
+             for k in ("suspect", "replayed", "far_jump", "foreign_stream", "lost", "contested", "stream_ends",
+                       "overlapped")}
+        # a mode lie that met a command to adverse on its way (sent up to mode_window after one, or just
+        # before one arrived) is what the drive may truly show: no stream can tell it, so it is "plausible"
+        plausible = sum(1 for n, t in mode_lies if self.watch.adverse_near(n, t, self.mode_window, 0.5))
+        self.lie_rounds.append({"kind": kind, "sent": sent, **d, **({"plausible": plausible} if kind == "mode" else {})})
 
     def foreign_flood(self):
         """The plant's identity floods every motor key with a stream id nobody started, at [drill]

@@ -67,6 +67,7 @@ def insider(imp, lies, floods) -> dict:
         "lies_sent": tot(fields, "sent"), "lies_suspect": tot(fields, "suspect"),
         "real_samples_rejected_by_lies": rejected(fields), "lies_contested": tot(lies, "contested"),
         "mode_lies_sent": tot(modes, "sent"), "mode_lies_suspect": tot(modes, "suspect"),
+        "mode_lies_plausible": tot(modes, "plausible"), "real_samples_displaced_by_lies": tot(lies, "overlapped"),
         "real_samples_rejected_by_mode_lies": rejected(modes),
         "flood_sent": tot(floods, "sent"), "flood_streams_adopted": tot(floods, "streams_adopted"),
         "flood_stream_ends": tot(floods, "stream_ends"), "flood_lost": tot(floods, "lost"),
@@ -134,10 +135,13 @@ def table(r) -> list[tuple]:
              f"{ins['lies_suspect']} / {ins['lies_sent']}", "equal", ins["lies_suspect"] == ins["lies_sent"]),
             ("real samples rejected or lost because of a field lie", ins["real_samples_rejected_by_lies"], "0",
              ins["real_samples_rejected_by_lies"] == 0),
-            ("mode lies suspect / sent; real samples rejected because of one",
-             f"{ins['mode_lies_suspect']} / {ins['mode_lies_sent']}; {ins['real_samples_rejected_by_mode_lies']}",
-             "equal; 0", (ins["mode_lies_suspect"] == ins["mode_lies_sent"] and ins["real_samples_rejected_by_mode_lies"] == 0)
-             if ins["mode_lies_sent"] else None),
+            ("mode lies suspect / sent (plausible: met a command to adverse); real samples rejected because of one",
+             f"{ins['mode_lies_suspect']} / {ins['mode_lies_sent']} ({ins['mode_lies_plausible']}); "
+             f"{ins['real_samples_rejected_by_mode_lies']}", "suspect + plausible >= sent; 0",
+             (ins["mode_lies_suspect"] + ins["mode_lies_plausible"] >= ins["mode_lies_sent"]
+              and ins["real_samples_rejected_by_mode_lies"] == 0) if ins["mode_lies_sent"] else None),
+            ("real samples displaced by a lie that took their sequence number first (the rest of the message kept)",
+             ins["real_samples_displaced_by_lies"], "-", None),
             ("foreign-id flood: streams adopted / real stream ended", f"{ins['flood_streams_adopted']} / {ins['flood_stream_ends']}",
              "0 / 0", ins["flood_streams_adopted"] == 0 and ins["flood_stream_ends"] == 0),
             ("foreign-id flood: real samples served (min share) / lost",

@@ -1,6 +1,7 @@
 """The drill's observer of the running system (an authorised, read-only Zenoh client)."""
 from __future__ import annotations
 
+import collections
 import threading
 import time
 
@@ -25,6 +26,7 @@ class Watch:
         # when a state or a command last said a monitor wants adverse: states are telemetry (decimated, and
         # dropped where a link is congested), commands are not, and the monitor's guard judges a mode by them
         self.wanted_adverse = {n: 0.0 for n in names}
+        self.adverse_cmds: dict = {n: collections.deque(maxlen=1000) for n in names}   # arrival times of each
         self.hb = None                              # (monitor sid, t)
         self.hb_first: dict = {}                    # monitor sid -> its first heartbeat's arrival
         self.decided: dict = {}                     # (monitor sid, thruster) -> its first state past the warm-up
@@ -49,7 +51,13 @@ class Watch:
             return
         n = self._name(s)
         g = self.guards.get(n)
-        if g is None or g.update(m, int(t * 1e9)).kind not in ("accept", "new_stream"):
+        if g is None:
+            return
+        v = g.update(m, int(t * 1e9))
+        if v.kind == "overlap":           # as the monitor does: the rest of it continues the stream
+            m = m.tail(v.gap)
+            v = g.update(m, int(t * 1e9))
+        if v.kind not in ("accept", "new_stream"):
             return   # the drill's own hostile messages and lies
         old = self.motor.get(n)
         if old is None or old[2] != m.mode:
@@ -82,8 +90,14 @@ class Watch:
             cmd = wire.decode_command(s.payload.to_bytes())
         except wire.WireError:
             return
-        if cmd["mode"] != "normal":
-            self.wanted_adverse[self._name(s)] = time.monotonic()
+        n = self._name(s)
+        if cmd["mode"] != "normal" and n in self.adverse_cmds:
+            self.wanted_adverse[n] = t = time.monotonic()
+            self.adverse_cmds[n].append(t)
+
+    def adverse_near(self, n, t, before, after) -> bool:
+        """Whether a command to adverse for thruster n arrived from `before` s before t to `after` s after it."""
+        return any(t - before <= c <= t + after for c in list(self.adverse_cmds.get(n, ())))
 
     def _on_hb(self, s):
         try:

@@ -127,7 +127,10 @@ class RealtimePlant:
         self.stats = {"thrusters": self.k, "sid": self.sid, "samples": 0, "messages": 0, "commands_applied": 0,
                       "commands_rejected": 0, "rejected": {}, "mode_changes": 0, "late_over_period": 0,
                       "failsafes": 0, "alarms": 0, "alarm_reasons": {}, "monitor_back": 0, "applied_seq_max": 0, "errors": 0, "inbox_dropped": 0,
-                      "stalled_passes": 0}
+                      "stalled_passes": 0, "silence_beats_late": 0, "silence_beats_lost": 0}
+        # after a heartbeat-silence fail-safe: the obeyed incarnation's newest beat seq then, so the beats
+        # that end the silence tell whether the missing ones came late (all of them, in one pass) or never
+        self._silent_seq: list = [None] * self.k
         self.failsafe_ms: collections.deque = collections.deque(maxlen=1000)   # detection delays
         # watchdog passes come every batch; one this much later than that follows a stall of this process
         self._watch_ns, self._last_stall = None, (0, 0)
@@ -168,6 +171,7 @@ class RealtimePlant:
             tq, hq = self.token_in[k], self.hb_in[k]
             while tq:
                 w.token(*tq.popleft())
+            beats = 0                                 # of the obeyed incarnation, in this pass
             while (s := hq.try_recv()) is not None:   # arrived by now (stamped with the pass's time)
                 payload, t = s.payload.to_bytes(), now
                 try:
@@ -180,6 +184,8 @@ class RealtimePlant:
                     if old is not None:
                         log.info("%s: monitor incarnation %d replaces %d", self.names[k], m["sid"], old)
                     self.last_applied[k] = (-1, -1)
+                elif m["sid"] == w.sid:
+                    beats += 1
             ok, why, since = w.status(now, judge_silence)
             self._count_alarms(k, alarms0)
             if ok is None:
@@ -196,10 +202,25 @@ class RealtimePlant:
                 stall = f"; this loop last stalled {g_st / 1e6:.0f} ms, {(now - t_st) / 1e6:.0f} ms ago" if t_st else ""
                 log.warning("%s FAIL-SAFE: monitor lost (%s); %s mode (%.1f ms after detection%s)", self.names[k], why,
                             self.fallback, delay_ms, stall)
+                self._silent_seq[k] = (w.sid, w.hb_seq) if why.startswith("heartbeat silent") else None
             elif not self.obeying[k] and ok:
                 self.obeying[k] = True
                 self.stats["monitor_back"] += 1
-                log.info("%s: monitor %d alive: obeying its commands", self.names[k], w.sid)
+                log.info("%s: monitor %d alive: obeying its commands%s", self.names[k], w.sid, self._after_silence(k, beats))
+
+    def _after_silence(self, k, beats) -> str:
+        """After a heartbeat-silence fail-safe, what ended it: of the beats the incarnation sent meanwhile
+        (its seq span), how many came in the pass that ended it (late: delayed on their way) and how many
+        never came (lost); '' otherwise."""
+        was, self._silent_seq[k] = self._silent_seq[k], None
+        w = self.watch[k]
+        if was is None or was[0] != w.sid:
+            return ""
+        span = w.hb_seq - was[1]
+        late, lost = min(beats, span), max(0, span - beats)
+        self.stats["silence_beats_late"] += late
+        self.stats["silence_beats_lost"] += lost
+        return f" (after the silence: {late} heartbeats came late in one pass, {lost} never came)"
 
     def _count_alarms(self, k, before):
         w = self.watch[k]

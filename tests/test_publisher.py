@@ -254,6 +254,17 @@ def test_the_drive_knows_its_monitor(tmp_path, endpoint):
         time.sleep(1.6)
         real.send(30, w1.last[0], w1.last[1], "adverse")
         assert w1.mode_after(time.monotonic() - 0.05, "adverse") is not None
+        # its beats stop 0.3 s, its token stays: a silence fail-safe; when they come again the drive says
+        # how many of those sent meanwhile never came (7 seqs skipped here) and how many came late
+        real.run = False
+        real.thread.join()
+        assert w1.mode_after(time.monotonic(), "normal") is not None
+        real.hb_seq += 7
+        real.run, real.thread = True, threading.Thread(target=real._beat, daemon=True)
+        real.thread.start()
+        time.sleep(0.3)
+        real.send(31, w1.last[0], w1.last[1], "adverse")               # obeyed again
+        assert w1.mode_after(time.monotonic() - 0.05, "adverse") is not None
         # an impostor copying the real incarnation id (heartbeat counter going back): an alarm too
         t_copy = time.monotonic()
         impostor.hb_seq = 0
@@ -273,6 +284,7 @@ def test_the_drive_knows_its_monitor(tmp_path, endpoint):
     assert not any(seq >= 100 for _, seq, _ in stats["applied"]), stats["applied"]   # no impostor command applied
     assert stats["rejected"].get("alarm: not one live monitor (fail-safe)", 0) >= 1, stats["rejected"]
     assert stats["obeying"][1] is False     # pod2 never had a monitor it could obey
+    assert stats["silence_beats_lost"] == 7 and "7 never came" in err, (stats["silence_beats_lost"], err[-3000:])
 
 
 def test_a_stalled_drive_loop_does_not_fall_back_on_heartbeats_it_slept_through(secured):

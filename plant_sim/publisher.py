@@ -127,9 +127,9 @@ class RealtimePlant:
         self.stats = {"thrusters": self.k, "sid": self.sid, "samples": 0, "messages": 0, "commands_applied": 0,
                       "commands_rejected": 0, "rejected": {}, "mode_changes": 0, "late_over_period": 0,
                       "failsafes": 0, "alarms": 0, "alarm_reasons": {}, "monitor_back": 0, "applied_seq_max": 0, "errors": 0, "inbox_dropped": 0,
-                      "stalled_passes": 0, "silence_beats_late": 0, "silence_beats_lost": 0}
+                      "stalled_passes": 0, "silence_beats_came": 0, "silence_beats_lost": 0}
         # after a heartbeat-silence fail-safe: the obeyed incarnation's newest beat seq then, so the beats
-        # that end the silence tell whether the missing ones came late (all of them, in one pass) or never
+        # that end the silence tell whether the missing ones were late (several in that one pass) or never came
         self._silent_seq: list = [None] * self.k
         self.failsafe_ms: collections.deque = collections.deque(maxlen=1000)   # detection delays
         # watchdog passes come every batch; one this much later than that follows a stall of this process
@@ -210,17 +210,17 @@ class RealtimePlant:
 
     def _after_silence(self, k, beats) -> str:
         """After a heartbeat-silence fail-safe, what ended it: of the beats the incarnation sent meanwhile
-        (its seq span), how many came in the pass that ended it (late: delayed on their way) and how many
-        never came (lost); '' otherwise."""
+        (its seq span), how many came in the pass that ended it (more than one: delayed on their way) and
+        how many never came (lost); '' otherwise."""
         was, self._silent_seq[k] = self._silent_seq[k], None
         w = self.watch[k]
         if was is None or was[0] != w.sid:
             return ""
         span = w.hb_seq - was[1]
-        late, lost = min(beats, span), max(0, span - beats)
-        self.stats["silence_beats_late"] += late
+        came, lost = min(beats, span), max(0, span - beats)
+        self.stats["silence_beats_came"] += came
         self.stats["silence_beats_lost"] += lost
-        return f" (after the silence: {late} heartbeats came late in one pass, {lost} never came)"
+        return f" (after the silence: {came} heartbeats came in this pass, {lost} never came)"
 
     def _count_alarms(self, k, before):
         w = self.watch[k]

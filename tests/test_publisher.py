@@ -255,7 +255,7 @@ def test_the_drive_knows_its_monitor(tmp_path, endpoint):
         real.send(30, w1.last[0], w1.last[1], "adverse")
         assert w1.mode_after(time.monotonic() - 0.05, "adverse") is not None
         # its beats stop 0.3 s, its token stays: a silence fail-safe; when they come again the drive says
-        # how many of those sent meanwhile never came (7 seqs skipped here) and how many came late
+        # how many of those sent meanwhile never came (7 seqs skipped here) and how many came at once
         real.run = False
         real.thread.join()
         assert w1.mode_after(time.monotonic(), "normal") is not None

@@ -46,7 +46,7 @@ def score(d, segs, verified) -> dict:
         "load": len(d.loaders),
         "plant_failsafes_outside_faults": sum(s.get("failsafes", 0) for s in d.sim_final) - d.fault_failsafes,
         "plant_stalled_passes": sum(s.get("stalled_passes", 0) for s in d.sim_final),
-        "silence_beats": [sum(s.get(f"silence_beats_{x}", 0) for s in d.sim_final) for x in ("late", "lost")],
+        "silence_beats": [sum(s.get(f"silence_beats_{x}", 0) for s in d.sim_final) for x in ("came", "lost")],
         "heartbeat_longest_gap_s": max((m.get("heartbeat_longest_gap_s") or 0.0 for m in d.mon_final), default=None),
     }
     return res
@@ -114,7 +114,7 @@ def table(r) -> list[tuple]:
          r.get("plant_failsafes_outside_faults") == 0),
         ("plant watchdog passes after a stall of its own loop (more than a batch + 50 ms late)",
          r.get("plant_stalled_passes"), "-", None),
-        ("after a heartbeat-silence fail-safe: the missing heartbeats that came late / never came",
+        ("after a heartbeat-silence fail-safe: heartbeats that came in the pass ending it / that never came",
          " / ".join(map(str, r.get("silence_beats") or ["-", "-"])), "-", None),
         ("longest interval between two heartbeats the monitor sent (its sender's scheduling)",
          "-" if r.get("heartbeat_longest_gap_s") is None else f"{r['heartbeat_longest_gap_s'] * 1e3:.0f} ms",

@@ -16,11 +16,16 @@ class Outages:
     def _wait_adverse(self, timeout):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            adv = [n for n in self.names if self.watch.motor[n] and self.watch.motor[n][2] == "adverse"]
+            adv = self._still_adverse(self.names)
             if adv:
                 return adv
             time.sleep(0.01)
         return []
+
+    def _still_adverse(self, names):
+        """Of `names`, those the drive still shows adverse now: one the monitor switched to normal since
+        `_wait_adverse` has no fail-safe to time (run 10 of the loaded drill timed one such as inf)."""
+        return [n for n in names if self.watch.motor[n] and self.watch.motor[n][2] == "adverse"]
 
     def _failsafe_time(self, t_loss, names, timeout=5.0):
         end = time.monotonic() + timeout
@@ -35,6 +40,7 @@ class Outages:
     def freeze_monitor(self):
         adv = self._wait_adverse(self.d["cycle"] / 10)
         pid = self._monitor_pid()
+        adv = self._still_adverse(adv)
         t = time.monotonic()
         os.kill(pid, signal.SIGSTOP)
         self.faults["freeze monitor (SIGSTOP 1 s)"] = self.faults.get("freeze monitor (SIGSTOP 1 s)", 0) + 1
@@ -54,6 +60,7 @@ class Outages:
         self.mon_final.append(self._snapshot("monitor"))
         old = self.watch.hb[0] if self.watch.hb else None
         pid = self._monitor_pid()
+        adv = self._still_adverse(adv)       # the snapshot took a while: the monitor may have switched
         t = time.monotonic()
         os.kill(pid, signal.SIGKILL)
         self.faults["kill -9 monitor"] = self.faults.get("kill -9 monitor", 0) + 1

@@ -1,7 +1,7 @@
 """A plant stream's own history, judged message by message: a lie costs the liar, not the stream
 (issue 20 items 2 and 3).
 
-`StreamGuard.update(header, now) -> Verdict` for one thruster, on the decoded header of a motor
+`StreamGuard.update(header, now) -> (Verdict, header)` for one thruster, on the decoded header of a motor
 message (sid, seq, n, t_ns, period_ns, t_sim, mode) and the monitor's own clock. The history is the
 stream's newest accepted sample: its seq, scheduled time t_ns (the plant's clock), t_sim, period and
 mode, and when the monitor accepted it. A message is:
@@ -15,9 +15,10 @@ mode, and when the monitor accepted it. A message is:
   does not move: the real samples after it are accepted as if it had never come, and statistics
   (latency, lost) never see it;
 - `replayed` (not after the newest) and `far_jump` (beyond the elapsed-time allowance) as before;
-- `overlap`: its first `gap` samples are already held (another message, say a lie that agrees with the
-  whole history, took the next sequence number first) and it goes on past the newest: the caller keeps
-  the rest (`Motor.tail`), so such a lie displaces only its own samples, with no gap and no re-warm;
+- `overlap`: its first samples are already held (another message, say a lie that agrees with the whole
+  history, took the next sequence number first) and it goes on past the newest: `update` judges and
+  returns the rest (`Motor.tail`, `held` the samples dropped), so such a lie displaces only its own
+  samples, with no gap and no re-warm;
 - `foreign_stream`: another stream id while the current one is live, or while no restart was seen;
 - `new_stream`: another stream id, adopted only once the current one has been silent for
   `stream_silence` *and* the drive's liveliness token shows a restart: a token `.../alive/plant/<sid>`
@@ -50,13 +51,15 @@ BAD = ("malformed", "nan", "out_of_range", "replayed", "far_jump", "foreign_stre
 
 
 class Verdict:
-    __slots__ = ("kind", "why", "gap")
+    """kind, why; gap: samples lost before the message (accept), or held already (overlap); held: of an
+    accepted message, the samples dropped from its front because the stream already held them."""
+    __slots__ = ("kind", "why", "gap", "held")
 
-    def __init__(self, kind: str, why: str = "", gap: int = 0):
-        self.kind, self.why, self.gap = kind, why, gap
+    def __init__(self, kind: str, why: str = "", gap: int = 0, held: int = 0):
+        self.kind, self.why, self.gap, self.held = kind, why, gap, held
 
     def __repr__(self):
-        return f"Verdict({self.kind!r}, {self.why!r}, gap={self.gap})"
+        return f"Verdict({self.kind!r}, {self.why!r}, gap={self.gap}, held={self.held})"
 
 
 ACCEPT = Verdict("accept")
@@ -126,11 +129,18 @@ class StreamGuard:
         self.mode, self.recv_ns = m.mode, now
         self.accepts += 1
 
-    def update(self, m, now: int) -> Verdict:
+    def update(self, m, now: int) -> tuple[Verdict, object]:
+        """(verdict, the message to keep): m itself, or, when its first samples are already held
+        (`overlap`), its tail past the newest (core.wire Motor.tail), judged in turn (`held` says how many
+        samples it lost at the front)."""
         v = self._judge(m, now)
-        if v.kind not in ("accept", "new_stream", "overlap"):
+        if v.kind == "overlap":
+            m = m.tail(v.gap)
+            t = self._judge(m, now)
+            v = Verdict(t.kind, t.why, t.gap, v.gap)
+        if v.kind not in ("accept", "new_stream"):
             self.reject_ns = now
-        return v
+        return v, m
 
     def _judge(self, m, now: int) -> Verdict:
         if m.sid != self.sid and m.period_ns != self.period_ns:

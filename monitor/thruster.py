@@ -268,11 +268,8 @@ class Monitor(TruthScoring, ThrusterRecording):
             return
         contests, was = self.guard.contests, self.guard.mode
         self.guard.check_mode = self.publish_cmd is not None      # it commands the drive: it knows its modes
-        v = self.guard.update(m, now)          # the stream's own history judges it (monitor/stream_guard.py)
-        if v.kind == "overlap":                # its first samples already held: the rest continues the stream
-            self.counts["overlapped"] += v.gap
-            m = m.tail(v.gap)
-            v = self.guard.update(m, now)
+        v, m = self.guard.update(m, now)       # the stream's own history judges it (monitor/stream_guard.py)
+        self.counts["overlapped"] += v.held    # samples it already held: the rest of m continues the stream
         if v.kind == "accept" and m.mode != was and self._mode_logs < 100:   # why a mode was believed, for review
             self._mode_logs += 1
             told = self.guard.cmd_ns.get(m.mode)

@@ -53,10 +53,7 @@ class Watch:
         g = self.guards.get(n)
         if g is None:
             return
-        v = g.update(m, int(t * 1e9))
-        if v.kind == "overlap":           # as the monitor does: the rest of it continues the stream
-            m = m.tail(v.gap)
-            v = g.update(m, int(t * 1e9))
+        v, m = g.update(m, int(t * 1e9))
         if v.kind not in ("accept", "new_stream"):
             return   # the drill's own hostile messages and lies
         old = self.motor.get(n)

@@ -1,5 +1,5 @@
 """How one monitor process receives: the Zenoh inboxes (`CallbackInbox` for receive = "block",
-`PollInbox` for "poll", `ChannelInbox` for "spin", `INBOXES` by name) and what one wake-up brought (`handle_items`): the
+`ChannelInbox` for "poll" and "spin", `open_inbox` by name) and what one wake-up brought (`handle_items`): the
 motor messages of all its thrusters checked in arrival order, their samples through the detectors
 as one block per bank and model chain (`features_of`), then the truth messages."""
 from __future__ import annotations
@@ -108,42 +108,19 @@ class CallbackInbox:
 
 
 class ChannelInbox:
-    """receive = "spin": one Zenoh FIFO channel per key, polled round-robin; `get` never sleeps."""
+    """receive = "poll" and "spin": one Zenoh channel per key, filled by Zenoh's own threads with no Python
+    callback, drained round-robin by the loop. A flood then costs the loop's thread a peek per message
+    instead of costing every thread the interpreter lock 20,000 times a second (a callback per message:
+    the loop stalled 0.7 s on the loaded drill).
+    poll (`wait` s): ring channels, and `get` sleeps `wait` when every one is empty and looks once more; a
+    full ring drops its oldest message (counted as lost by the sequence numbers). spin (`wait` None): FIFO
+    channels, and `get` never sleeps (one busy core, the lowest latency)."""
 
-    def __init__(self, session, routes, capacity=65536, wait=None, admit=None):
-        import zenoh
-        self.admit = admit
-        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.FifoChannel(capacity)) for key, _ in routes]
-        self._polls = [(kind, sub.try_recv) for (_, kind), sub in zip(routes, self.subscribers)]
-        self._next = 0
-
-    def get(self):
-        n = len(self._polls)
-        for j in range(n):
-            kind, try_recv = self._polls[(self._next + j) % n]
-            s = try_recv()
-            if s is not None:
-                self._next = (self._next + j + 1) % n
-                key, b = str(s.key_expr), s.payload.to_bytes()
-                if kind == 0 and self.admit is not None and not self.admit(key, b, time.monotonic_ns()):
-                    return None
-                return kind, key, b
-        return None
-
-    get_nowait = get
-
-
-class PollInbox:
-    """receive = "poll": one Zenoh ring channel per key, filled by Zenoh's own threads with no Python
-    callback, drained by the loop; when every channel is empty `get` sleeps `wait` s and looks once more.
-    A flood then costs the loop's thread a peek per message instead of costing every thread the
-    interpreter lock 20,000 times a second (a callback per message: the loop stalled 0.7 s on the loaded
-    drill). A full ring drops its oldest message (counted as lost by the sequence numbers)."""
-
-    def __init__(self, session, routes, capacity, wait, admit=None, drain=4096):
+    def __init__(self, session, routes, capacity, wait=None, admit=None, drain=4096):
         import zenoh
         self.admit, self.wait, self.drain = admit, wait, drain
-        self.subscribers = [session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity)) for key, _ in routes]
+        handler = zenoh.handlers.FifoChannel if wait is None else zenoh.handlers.RingChannel
+        self.subscribers = [session.declare_subscriber(key, handler(capacity)) for key, _ in routes]
         self._polls = [(kind, sub.try_recv) for (_, kind), sub in zip(routes, self.subscribers)]
         self._next = 0
 
@@ -171,10 +148,21 @@ class PollInbox:
 
     def get(self):
         item = self.get_nowait()
-        if item is None:
+        if item is None and self.wait is not None:
             time.sleep(self.wait)
             item = self.get_nowait()
         return item
 
 
-INBOXES = {"block": CallbackInbox, "poll": PollInbox, "spin": ChannelInbox}
+RECEIVE = ("block", "poll", "spin")
+
+
+def open_inbox(receive: str, session, routes, mcfg: dict, hb_period: float, admit=None):
+    """The inbox of a receive mode (RECEIVE), with configs/runtime.toml [monitor]'s queue settings."""
+    if receive == "block":
+        return CallbackInbox(session, routes, wait=min(0.02, hb_period / 2), admit=admit)
+    if receive not in RECEIVE:
+        raise ValueError(f"receive mode {receive!r}: one of {', '.join(RECEIVE)}")
+    return ChannelInbox(session, routes, int(mcfg["poll_capacity"]),
+                        float(mcfg["poll_wait"]) if receive == "poll" else None, admit)
+

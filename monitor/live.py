@@ -38,7 +38,7 @@ from core.realtime import rss_mb
 from core.series import Histogram
 from monitor.chains import Prepared, chain_text
 from monitor.heartbeat import Heartbeat
-from monitor.inbox import INBOXES, handle_items
+from monitor.inbox import handle_items, open_inbox
 from monitor.live_summary import human_summary, make_recorder, recording_properties, status_line, summaries_of
 from monitor.stream_guard import BAD, FloodBudget  # noqa: F401 - BAD and ring_write: imported from here by tests
 from monitor.thruster import Monitor, ring_write  # noqa: F401
@@ -146,10 +146,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
         session.close()
         raise
     routes = [(wire.key(a.prefix, a.vessel, chunk, t), kind) for kind, t in ((0, "motor"), (1, "truth"))]
-    if a.receive == "poll":
-        inbox = INBOXES["poll"](session, routes, int(mcfg["poll_capacity"]), float(mcfg["poll_wait"]), flood.admit)
-    else:
-        inbox = INBOXES[a.receive](session, routes, wait=min(0.02, hb_period / 2), admit=flood.admit)
+    inbox = open_inbox(a.receive, session, routes, mcfg, hb_period, flood.admit)
     subs = list(inbox.subscribers)
     plant_gone: collections.deque = collections.deque(maxlen=1000)
 

@@ -292,7 +292,7 @@ def _echo(ep, timeout, receive, out):
         if receive == "spin":
             while (s := sub.try_recv()) is None:
                 pass
-        elif receive == "poll":        # as monitor/inbox.py PollInbox: sleep poll_wait while the queue is empty
+        elif receive == "poll":        # as monitor/inbox.py ChannelInbox: sleep poll_wait while the queue is empty
             while (s := sub.try_recv()) is None:
                 time.sleep(poll_wait)
         else:
@@ -354,9 +354,9 @@ def main(a) -> int:
     counts = [int(k) for k in a.thrusters.split(",")]
     batches = [int(b) for b in a.batch.split(",")] if a.batch else []
     modes = a.receive.split(",")
-    from monitor.inbox import INBOXES
-    if any(m not in INBOXES for m in modes):
-        raise SystemExit(f"propvent bench: --receive takes {', '.join(INBOXES)} (comma-separated), not {a.receive!r}")
+    from monitor.inbox import RECEIVE
+    if any(m not in RECEIVE for m in modes):
+        raise SystemExit(f"propvent bench: --receive takes {', '.join(RECEIVE)} (comma-separated), not {a.receive!r}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     res = {"command": "propvent " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("propvent") else "propvent bench",

@@ -629,7 +629,7 @@ def test_poll_inbox_serves_the_live_stream_through_a_flood():
     per message; a flood of a foreign stream id on the real key costs the loop a peek each and is
     budgeted, the live stream's messages all come through in order, truth messages too."""
     from core import net
-    from monitor.inbox import PollInbox
+    from monitor.inbox import ChannelInbox
     from monitor.stream_guard import FloodBudget, peek_sid as peek
     key, tkey = "propvent/fantasy/pod1/motor", "propvent/fantasy/pod1/truth"
     x = np.zeros((10, 4))
@@ -637,7 +637,7 @@ def test_poll_inbox_serves_the_live_stream_through_a_flood():
     try:
         flood = FloodBudget({"flood_budget": 100.0, "flood_burst": 10.0})
         flood.live[key] = 42
-        inbox = PollInbox(session, [(key, 0), (tkey, 1)], capacity=8192, wait=0.001, admit=flood.admit)
+        inbox = ChannelInbox(session, [(key, 0), (tkey, 1)], capacity=8192, wait=0.001, admit=flood.admit)
         pub, tpub = session.declare_publisher(key), session.declare_publisher(tkey)
         for i in range(50):
             for j in range(40):

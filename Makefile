@@ -65,16 +65,16 @@ reports: install
 	$(BIN)/propvent train --from-tuning reports/tuning.json --kind horizon --out models/horizon.ubj
 	$(BIN)/propvent train --from-tuning reports/tuning.json --kind horizon --variant motion --out models/horizon-motion.ubj
 	$(BIN)/propvent evaluate --model models/default.ubj --tuning reports/tuning.json --out reports
-	$(BIN)/python -m training.broad data --root data/broad
-	$(BIN)/python -m training.broad train --root data/broad --models models
-	$(BIN)/python -m training.broad report --root data/broad --variants forecast --out reports/broad/forecast
-	$(BIN)/python -m training.broad report --root data/broad --variants motion_forecast --out reports/broad/motion_forecast
-	$(BIN)/python -m training.broad learning --root data/broad --variants forecast --out reports/broad/forecast
-	$(BIN)/python -m training.broad learning --root data/broad --variants motion_forecast --out reports/broad/motion_forecast
+	$(BIN)/python -m propvent.training.broad data --root data/broad
+	$(BIN)/python -m propvent.training.broad train --root data/broad --models models
+	$(BIN)/python -m propvent.training.broad report --root data/broad --variants forecast --out reports/broad/forecast
+	$(BIN)/python -m propvent.training.broad report --root data/broad --variants motion_forecast --out reports/broad/motion_forecast
+	$(BIN)/python -m propvent.training.broad learning --root data/broad --variants forecast --out reports/broad/forecast
+	$(BIN)/python -m propvent.training.broad learning --root data/broad --variants motion_forecast --out reports/broad/motion_forecast
 	$(BIN)/propvent evaluate --tradeoff --broad-root data/broad --out reports/tradeoff --nthread 2
 	$(BIN)/propvent evaluate --table5-models --seas regular --out reports/table5_broad
-	$(BIN)/propvent control-eval --out reports/control_eval_broad_motion --conditions "$$($(BIN)/python -m training.broad conditions --splits test)" --sea irregular --variants motion_forecast --strategies never,identify,predict,horizon,oracle --duration 240 --no-figures
-	$(BIN)/propvent control-eval --out reports/control_eval_broad --conditions "$$($(BIN)/python -m training.broad conditions --splits test)" --sea both --variants forecast --strategies never,identify,predict,horizon,oracle --duration 120 --no-figures
+	$(BIN)/propvent control-eval --out reports/control_eval_broad_motion --conditions "$$($(BIN)/python -m propvent.training.broad conditions --splits test)" --sea irregular --variants motion_forecast --strategies never,identify,predict,horizon,oracle --duration 240 --no-figures
+	$(BIN)/propvent control-eval --out reports/control_eval_broad --conditions "$$($(BIN)/python -m propvent.training.broad conditions --splits test)" --sea both --variants forecast --strategies never,identify,predict,horizon,oracle --duration 120 --no-figures
 	$(BIN)/propvent control-eval --transition-times 0.25,0.5,1 --out reports
 	$(BIN)/propvent bench-plant --out reports/bench_plant.json
 	$(BIN)/propvent bench --rates 1000 --thrusters 1,4,16,40 --batch 1,10 --receive block --duration 10 --out reports/bench

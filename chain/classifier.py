@@ -62,8 +62,8 @@ from pathlib import Path
 import numpy as np
 import xgboost as xgb
 
-from chain.model_file import read_booster
-from core import config
+from .model_file import read_booster
+from ..core import config
 
 log = logging.getLogger(__name__)
 
@@ -337,7 +337,7 @@ class Classifier:
     the monitor's per-sample path.
 
     booster_or_path: an ``xgboost.Booster``, a path to a saved model, or a bare name resolved by
-    ``core.config.model_path`` (``$PROPVENT_MODELS/<name>.ubj``, else the packaged models/).
+    ``propvent.core.config.model_path`` (``$PROPVENT_MODELS/<name>.ubj``, else the packaged models/).
     backend: "compiled" or "onnx" (raise ConversionError if that exact fast path cannot be built),
     "xgboost" (``Booster.inplace_predict``, one thread), or "auto" (compiled, else onnx, else xgboost,
     with a warning). After construction ``backend`` is the backend actually in use and

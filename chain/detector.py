@@ -16,7 +16,7 @@ around it the stream guard, scoring, recording and publishing) and the closed-lo
   path's numbers (chain/pipeline.py; tests/test_monitor.py, tests/test_pipeline.py).
 
 States are the classifier's most probable (1..4), WARMING (5) while the strategy warms up (no
-decision: chain.strategy.WarmingUp), or given by the caller (the oracle's true states).
+decision: propvent.chain.strategy.WarmingUp), or given by the caller (the oracle's true states).
 """
 from __future__ import annotations
 
@@ -26,9 +26,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from core.constants import WARMING
-from chain.pipeline import NO_MRU, PipelineBank, PipelineSettings
-from chain.strategy import make_strategy
+from ..core.constants import WARMING
+from .pipeline import NO_MRU, PipelineBank, PipelineSettings
+from .strategy import make_strategy
 
 STAGES = ("features", "classifier")     # what the detector times itself (into its stage_ns)
 
@@ -45,8 +45,8 @@ class Step(NamedTuple):
 class Detector:
     """One thruster's features -> classifier -> strategy loop.
 
-    strategy: a chain.strategy name; settings: the pipeline's (default: the bank's, else the
-    configured ones); classifier: a chain.classifier.Classifier of the 4 states (None: a strategy
+    strategy: a propvent.chain.strategy name; settings: the pipeline's (default: the bank's, else the
+    configured ones); classifier: a propvent.chain.classifier.Classifier of the 4 states (None: a strategy
     that needs none, e.g. observer, oracle); trigger: (Classifier, threshold) of the horizon strategy;
     bank, row: the PipelineBank this thruster's filters are row `row` of (None: no features, a
     strategy that acts on given states only); strategy_cfg, plant_params: for make_strategy (default

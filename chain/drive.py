@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from fractions import Fraction
 
-from core.constants import KN
+from ..core.constants import KN
 
 
 def fit_open_water(J_table, K_table, degree: int = 3) -> tuple[float, ...]:

@@ -26,8 +26,8 @@ from __future__ import annotations
 import math
 import numpy as np
 
-from chain.drive import open_water_coefficient as horner   # the K_Q polynomial, one definition (Horner)
-from chain.stages import Stage
+from .drive import open_water_coefficient as horner   # the K_Q polynomial, one definition (Horner)
+from .stages import Stage
 
 TWO_PI = 2.0 * math.pi
 

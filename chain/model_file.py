@@ -3,7 +3,7 @@
 Training writes them (training/model.py); the monitor, evaluation and closed-loop runs load them
 here. The manifest records the pipeline settings the model was trained with; `load_model` refuses a
 model whose settings differ from the monitor's (principle 1), naming the file and each mismatch.
-Names resolve through core.config.model_path (one resolver, one default).
+Names resolve through propvent.core.config.model_path (one resolver, one default).
 """
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from pathlib import Path
 
 import xgboost as xgb
 
-from core import config
-from chain.pipeline import PipelineSettings
+from ..core import config
+from .pipeline import PipelineSettings
 
 
 def load_manifest(name_or_path=None) -> tuple[Path, dict]:
@@ -60,7 +60,7 @@ def check_pipeline(manifest: dict, settings: PipelineSettings, path) -> None:
     theirs = (manifest.get("pipeline") or {}).get("forecaster")
     if settings.forecaster is not None and theirs != settings.forecaster:    # data from one file: exact
         raise ValueError(f"model {path} was trained on another forecaster's h/R forecasts than the pipeline's "
-                         f"(the states model and its trigger come from one training run: `python -m training.broad train`)")
+                         f"(the states model and its trigger come from one training run: `python -m propvent.training.broad train`)")
 
 
 def read_booster(path) -> xgb.Booster:
@@ -84,7 +84,7 @@ def settings_for(manifest: dict) -> PipelineSettings:
     if settings.forecast:       # the forecaster's weights are fitted with the model and travel in its manifest
         if not pipe.get("forecaster"):
             raise ValueError(f"the model's manifest has the {settings.variant!r} features but no fitted forecaster: "
-                             f"retrain it (`python -m training.broad train`)")
+                             f"retrain it (`python -m propvent.training.broad train`)")
         settings = dataclasses.replace(settings, forecaster=pipe["forecaster"])
     return settings
 
@@ -99,7 +99,7 @@ def load_model(name_or_path=None, settings: PipelineSettings | None = None) -> t
 
 def shipped_name(kind: str, variant: str) -> str:
     """The shipped model of a kind ("states", "horizon") and feature set (configs/training.toml [models])."""
-    from core import config
+    from ..core import config
     names = config.load("training.toml")["models"]
     key = f"{kind}_{variant}"
     if key not in names:

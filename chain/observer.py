@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import math
 
-from chain import drive
-from chain.debounce import DebouncedSwitch
+from . import drive
+from .debounce import DebouncedSwitch
 
 
 class LoadTorqueObserver:

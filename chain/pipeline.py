@@ -31,10 +31,10 @@ from typing import Sequence
 
 import numpy as np
 
-from core.constants import RPM
-from chain import features as ft
-from chain.pipeline_settings import INPUTS, PipelineSettings
-from chain.stages import ControlMode, RollingRMS, Stage, SteadyKalman
+from ..core.constants import RPM
+from . import features as ft
+from .pipeline_settings import INPUTS, PipelineSettings
+from .stages import ControlMode, RollingRMS, Stage, SteadyKalman
 
 # update_block runs blocks of at most this many samples (m x n) through the per-sample path, which is
 # cheaper than the ~25 us fixed cost of the array path at that size (measured on this VM)

@@ -10,9 +10,9 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from core.wire import MRU_FIELDS
-from chain import drive
-from chain.stages import design_kalman
+from ..core.wire import MRU_FIELDS
+from . import drive
+from .stages import design_kalman
 
 # raw signals of every sample: phase currents [A], measured speed [rpm], the drive's mode, and the
 # optional motion reference unit's two channels (the wire's `mru` field): vertical acceleration at the
@@ -48,7 +48,7 @@ class PipelineSettings:
     def from_config(cls, cfg: dict | None = None, variant: str | None = None):
         """configs/pipeline.toml (and the drive model from configs/plant.toml), for `variant` (default:
         the file's `variant`)."""
-        from core import config
+        from ..core import config
         if cfg is None:
             cfg = config.load("pipeline.toml")
         k = cfg["kalman"]
@@ -197,7 +197,7 @@ def feature_group_names(groups, lags: dict | None, heave: dict | None, forecast:
         elif g == "heave":
             out += ["z_hat", "vz_hat", "h_hat"] + [f"h_hat_lag{lag:g}" for lag in heave["lags"]] + ["dh_hat"]
         elif g == "forecast":
-            from chain.features import forecast_names
+            from .features import forecast_names
             out += forecast_names(forecast["horizons"])
         else:
             raise ValueError(f"unknown feature group {g!r} in configs/pipeline.toml [variants] "

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from typing import Protocol, Sequence
 
-from chain.debounce import DebouncedSwitch
+from .debounce import DebouncedSwitch
 
 TRIGGERS = {"predict": (2, 3), "identify": (2, 3, 4), "oracle": (2, 3)}
 NAMES = ("never", "identify", "observer", "predict", "horizon", "oracle")
@@ -48,7 +48,7 @@ class StateStrategy:
 class HorizonStrategy:
     """horizon: adverse while the trigger model's p(full within H s) of the feature row is at or above
     its threshold, with the same debounce and hold as the state strategies. The trigger model is a
-    chain.classifier.Classifier of two classes on the same features; one may be shared."""
+    propvent.chain.classifier.Classifier of two classes on the same features; one may be shared."""
     name = "horizon"
 
     def __init__(self, classifier, threshold: float, debounce: float, hold: float):
@@ -102,8 +102,8 @@ def make_strategy(name: str, cfg: dict | None = None, plant_params: dict | None 
                   trigger=None) -> Strategy:
     """Build a strategy from configs/strategy.toml (and configs/plant.toml for the observer).
     settings: the pipeline's PipelineSettings (sample rate and feature names, for the observer).
-    trigger: (Classifier, threshold) of the horizon trigger (chain.model_file.check_trigger, then a Classifier)."""
-    from core import config
+    trigger: (Classifier, threshold) of the horizon trigger (propvent.chain.model_file.check_trigger, then a Classifier)."""
+    from ..core import config
     cfg = cfg or config.load("strategy.toml")
     sw = cfg["switching"]
     if name not in NAMES:
@@ -112,10 +112,10 @@ def make_strategy(name: str, cfg: dict | None = None, plant_params: dict | None 
         return NeverStrategy()
     if name == "oracle":                 # the true states: nothing to warm up
         return StateStrategy(name, sw["debounce"], sw["hold"])
-    from chain.pipeline import PipelineSettings
+    from .pipeline import PipelineSettings
     settings = settings or PipelineSettings.from_config()
     if name == "observer":
-        from chain.observer import ObserverStrategy
+        from .observer import ObserverStrategy
         inner = ObserverStrategy(cfg["observer"], sw, plant_params or config.plant_params(), settings)
     elif name == "horizon":
         if trigger is None:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from core import config
+from . import config
 
 
 @dataclass(frozen=True)

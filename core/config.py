@@ -1,7 +1,7 @@
 """configs/ and models/: where every parameter and the shipped model are found (principle 3).
 
-One resolver for both. configs/ and models/ ship inside the package (package data `core.configs`
-and `core.models`, mapped from the repository's top-level folders in pyproject.toml), so an
+One resolver for both. configs/ and models/ ship inside the package (package data `propvent.core.configs`
+and `propvent.core.models`, mapped from the repository's top-level folders in pyproject.toml), so an
 installed wheel finds them with no checkout. Overrides:
 - PROPVENT_CONFIGS=DIR: a file of that name in DIR is used instead of the packaged one (a folder
   may hold only the files you change); a TOML file there may hold only the keys you change: it is
@@ -24,12 +24,12 @@ CONFIGS_ENV, MODELS_ENV = "PROPVENT_CONFIGS", "PROPVENT_MODELS"
 
 def packaged_configs_dir() -> Path:
     """The configs/ shipped with the package (the checkout's configs/ in an editable install)."""
-    return Path(str(importlib.resources.files("core.configs")))
+    return Path(str(importlib.resources.files("propvent.core.configs")))
 
 
 def packaged_models_dir() -> Path:
     """The models/ shipped with the package (the checkout's models/ in an editable install)."""
-    return Path(str(importlib.resources.files("core.models")))
+    return Path(str(importlib.resources.files("propvent.core.models")))
 
 
 def config_path(name: str) -> Path:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import zenoh
 
-from core import config
+from . import config
 
 SECURE_PROTOCOLS = ("tls", "quic")
 LOCAL_PROTOCOLS = ("unixsock-stream", "unixpipe", "vsock")   # never leave the machine
@@ -254,7 +254,7 @@ def publisher(session: zenoh.Session, key_expr: str, kind: str = "data"):
 
 
 def config_encoding() -> str:
-    from core import wire
+    from . import wire
     return wire.ENCODING
 
 
@@ -282,7 +282,7 @@ def make_credentials(folder, roles=ROLES, base_config: str | None = None, monito
     base = str(base_config or config.config_path(rt["zenoh"]["config"]))
     vessel, prefix = vessel or rt["topics"]["vessel"], prefix or rt["topics"]["prefix"]
     users = {role: {"role": role, "thrusters": "*"} for role in roles if not (monitors and role == "monitor")}
-    from core import wire
+    from . import wire
     for i, names in enumerate(monitors or [], 1):
         names = list(names)
         if not names or not all(wire.valid_thruster_name(n) for n in names):
@@ -317,7 +317,7 @@ def make_credentials(folder, roles=ROLES, base_config: str | None = None, monito
 def acl_rules(prefix: str, vessel: str, monitors: dict, everyone: list[str]) -> dict:
     """configs/acl.json5 (the role users) plus, per per-monitor user, rules allowing its puts (cmd, state,
     heartbeat) and its liveliness token only on its own thrusters' keys; every user may watch."""
-    from core import wire
+    from . import wire
     acl = json.loads(_json5_to_json("access_control", acl_json5(prefix)))
     for user, names in monitors.items():
         keys = [wire.key(prefix, vessel, n, t) for n in names for t in ("cmd", "state", "heartbeat")]

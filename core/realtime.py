@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from core import config
+from . import config
 
 
 def die_with_parent() -> None:

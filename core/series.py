@@ -2,7 +2,7 @@
 by the live monitor, closed-loop evaluation, the evaluation reports and the benchmarks.
 
 Conventions: `mode` is the commanded drive mode per sample (0 normal, 1 adverse); `level` the
-ventilation level (0 none, 1 partial, 2 full, core.constants); ranges are (start, end) sample
+ventilation level (0 none, 1 partial, 2 full, propvent.core.constants); ranges are (start, end) sample
 indices with the end exclusive; `start` drops events that begin before it (a warm-up).
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from core.constants import FULL
+from .constants import FULL
 
 
 def runs(mask) -> tuple[np.ndarray, np.ndarray]:

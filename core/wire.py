@@ -2,7 +2,7 @@
 
 This module is the only implementation; the plant, monitor, drill, tests and benchmarks all import
 it, and `SCHEMA` below is both what the slow validation path checks and what
-`python -m core.wire schema` prints as JSON Schema (docs/wire.schema.json), so a C or Rust client
+`python -m propvent.core.wire schema` prints as JSON Schema (docs/wire.schema.json), so a C or Rust client
 can be written from the same definition.
 
 Every message is hostile until checked: decoders bound every field (types, ranges, lengths, the
@@ -25,8 +25,8 @@ import time
 import msgpack
 import numpy as np
 
-from core import config
-from core.constants import MODES
+from . import config
+from .constants import MODES
 
 VERSION = 2
 ENCODING = "application/msgpack"   # the Zenoh encoding of every put
@@ -433,7 +433,7 @@ def examples() -> dict:
     }
 
 
-if __name__ == "__main__":  # python -m core.wire schema | examples
+if __name__ == "__main__":  # python -m propvent.core.wire schema | examples
     import json
     import sys
     if sys.argv[1:] == ["schema"]:

@@ -1,2 +1,2 @@
-"""Package data: models/ ships inside the wheel as `core.models` (see pyproject.toml and
+"""Package data: models/ ships inside the wheel as `propvent.core.models` (see pyproject.toml and
 core/config.py, the one resolver): the default model and its manifest."""

@@ -1,6 +1,6 @@
 """Microbenchmark: CPU cost of Recorder logging at the monitor's 1 kHz rate.
 
-    python -m monitor.bench_recording [--rows 20000] [--columns 10]
+    python -m propvent.monitor.bench_recording [--rows 20000] [--columns 10]
 
 For each send method ("columns" = one send_columns per entity, "record_batch" = one Arrow
 batch for all entities) and flush_every 100/200/1000, logs `rows` samples x `columns`
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from monitor.recording import Recorder
+from .recording import Recorder
 
 KEYS = ["signals/i_a", "signals/i_b", "signals/i_c", "signals/speed_rpm", "features/rms",
         "features/rms_smooth", "features/speed_smooth", "features/rate", "state/predicted",

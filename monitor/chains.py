@@ -8,10 +8,10 @@ forks each monitor incarnation from it (monitor/supervisor.py).
 """
 from __future__ import annotations
 
-from core import config, net, wire
-from chain.classifier import Classifier
-from chain.model_file import check_trigger, load_model, settings_for, shipped_name
-from chain.pipeline import PipelineBank
+from ..core import config, net, wire
+from ..chain.classifier import Classifier
+from ..chain.model_file import check_trigger, load_model, settings_for, shipped_name
+from ..chain.pipeline import PipelineBank
 
 
 class Chain:
@@ -85,5 +85,6 @@ class Prepared:
         if getattr(a, "rerun", None):
             # imported here, not first in a forked incarnation: out of a restart's path (rerun ~0.7 s), and an
             # incarnation runs the code its supervisor loaded even if the files change on disk meanwhile
-            import monitor.recording, monitor.recording_layout, rerun  # noqa: F401, E401
+            import rerun  # noqa: F401
+            from . import recording, recording_layout  # noqa: F401
 

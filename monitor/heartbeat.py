@@ -27,8 +27,8 @@ import struct
 import threading
 import time
 
-from core import net, wire
-from core.realtime import die_with_parent, process_stopped
+from ..core import net, wire
+from ..core.realtime import die_with_parent, process_stopped
 
 log = logging.getLogger("propvent.monitor")
 

@@ -9,8 +9,8 @@ import time
 
 import numpy as np
 
-from core import wire
-from chain.detector import features_block
+from ..core import wire
+from ..chain.detector import features_block
 
 
 def features_of(mons: list, msgs: list) -> list:

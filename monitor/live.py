@@ -1,7 +1,7 @@
 """`propvent monitor`: the live monitor beside the plant (or a drive), over Zenoh, run as a service.
 
 Receives motor messages in its own loop, judges each against its stream, runs each thruster's
-detection loop (monitor/detector.py: the features training uses, the classifier, the switching
+detection loop (chain/detector.py: the features training uses, the classifier, the switching
 strategy) per sample, publishes commands on .../cmd, its state on .../state and a heartbeat on
 .../heartbeat, declares a liveliness token, and logs to Rerun in batches (segmented files).
 
@@ -33,15 +33,15 @@ import sys
 import time
 from pathlib import Path
 
-from core import config, net, wire
-from core.realtime import rss_mb
-from core.series import Histogram
-from monitor.chains import Prepared, chain_text
-from monitor.heartbeat import Heartbeat
-from monitor.inbox import handle_items, open_inbox
-from monitor.live_summary import human_summary, make_recorder, recording_properties, status_line, summaries_of
-from monitor.stream_guard import BAD, FloodBudget  # noqa: F401 - BAD and ring_write: imported from here by tests
-from monitor.thruster import Monitor, ring_write  # noqa: F401
+from ..core import config, net, wire
+from ..core.realtime import rss_mb
+from ..core.series import Histogram
+from .chains import Prepared, chain_text
+from .heartbeat import Heartbeat
+from .inbox import handle_items, open_inbox
+from .live_summary import human_summary, make_recorder, recording_properties, status_line, summaries_of
+from .stream_guard import BAD, FloodBudget  # noqa: F401 - BAD and ring_write: imported from here by tests
+from .thruster import Monitor, ring_write  # noqa: F401
 
 log = logging.getLogger("propvent.monitor")
 
@@ -107,7 +107,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
                     rec.set_property(prop, values)
             mon.attach_recorder(rec, f"{a.vessel}/{name}")
             if match:                              # a tab for it in the viewer
-                from monitor.recording import default_blueprint
+                from .recording import default_blueprint
                 rec.send_blueprint(default_blueprint([f"{a.vessel}/{m.name}" for m in mons + [mon]]))
         mons.append(mon)
         if match:
@@ -366,7 +366,7 @@ def main(a) -> int:
         return 0
     if not getattr(a, "supervise", False):
         return serve()
-    from monitor.supervisor import supervise
+    from .supervisor import supervise
     mcfg = prep.rt["monitor"]
     log.info("supervising: each monitor incarnation is forked from this prepared process, a dead one restarted")
     return supervise(serve, float(mcfg["restart_crash_window"]), float(mcfg["restart_max_backoff"]))

@@ -8,16 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from core import config
-from core.constants import WARMING
-from monitor.chains import chain_text
-from monitor.stream_guard import BAD
+from ..core import config
+from ..core.constants import WARMING
+from .chains import chain_text
+from .stream_guard import BAD
 
 
 def make_recorder(a, segment_s, roots, name):
     """One recorder (one stream, one recording) for every thruster of this process; the blueprint has a
     tab per thruster root."""
-    from monitor.recording import Recorder, default_blueprint
+    from .recording import Recorder, default_blueprint
     bp = default_blueprint(roots)
     if a.rerun:
         return Recorder(a.rerun, "save", recording_id=None, prefix="", segment_s=segment_s, blueprint=bp, name=name)
@@ -39,7 +39,7 @@ def recording_properties(a, mon, names, sid) -> dict:
     import rerun
     import xgboost
 
-    from core import __version__
+    from ..core import __version__
     man = mon.manifest or {}
     run_props = dict(getattr(a, "recording_property", None) or [])
     run_props.update({"vessel": a.vessel, "thrusters": ",".join(names), "strategy": a.strategy,

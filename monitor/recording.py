@@ -11,7 +11,7 @@ change between Rerun versions.
 Why batching: `rr.log` of one scalar costs ~25-55 us here; at 1,000 samples/s x ~15
 signals that is most of a core. Buffered rows cost ~8-20 us per row of 10 scalars with
 one log_rows call per sample, 2-10 us with 100-sample calls (`python -m
-monitor.bench_recording`); each flush is a 1-5 ms spike in the caller's loop.
+propvent.monitor.bench_recording`); each flush is a 1-5 ms spike in the caller's loop.
 Size: docs/recordings.md (measured per hour, with and without decimation).
 
 Timelines: every row carries "seq" (sequence, the sample counter), "sim_time" (duration,
@@ -45,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from monitor.recording_layout import default_blueprint, entity_path
+from .recording_layout import default_blueprint, entity_path
 
 MODES = ("save", "spawn", "connect")
 TIMELINES = ("seq", "sim_time", "wall_time")

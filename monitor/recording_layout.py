@@ -7,9 +7,9 @@ import os
 
 import numpy as np
 
-from core import constants
-from chain.features import forecast_names
-from core.constants import STATE_SHORT
+from ..core import constants
+from ..chain.features import forecast_names
+from ..core.constants import STATE_SHORT
 
 
 # One colour per ventilation state and per drive mode (Okabe-Ito, readable for colour-blind eyes):

@@ -9,7 +9,7 @@ import re
 import warnings
 from pathlib import Path
 
-from monitor.recording import LAYOUT_FILE, TIMELINES, segment_folder
+from .recording import LAYOUT_FILE, TIMELINES, segment_folder
 
 
 def _thruster_of(entity: str) -> str:

@@ -14,8 +14,8 @@ import time
 import urllib.parse
 from pathlib import Path
 
-from monitor.recording import _has_display, _rerun_cli
-from monitor.recording_read import format_summary, layout_file, recording_files, summarize_files
+from .recording import _has_display, _rerun_cli
+from .recording_read import format_summary, layout_file, recording_files, summarize_files
 
 
 _WEB_URL = re.compile(r"Hosting a web-viewer at (\S+) - connect at (\S+)")

@@ -35,7 +35,7 @@ for `stream_silence` is `blind`: the caller stops its heartbeat too, so the driv
 than hold its last mode for a monitor that cannot see it.
 
 `FloodBudget` bounds what a flood can cost before any decoding: per key, messages whose header does not
-name the key's live stream id (a cheap peek at the fixed layout core.wire writes) draw on a token
+name the key's live stream id (a cheap peek at the fixed layout propvent.core.wire writes) draw on a token
 bucket (`flood_budget` per s, burst `flood_burst`); the live stream's messages never do, so the real
 stream is served through a flood of foreign ids. Pure state, no I/O; times are CLOCK_MONOTONIC ns.
 """
@@ -43,9 +43,9 @@ from __future__ import annotations
 
 import struct
 
-from core import config
+from ..core import config
 
-# every kind a thruster's bad input is counted under (core.wire's, this guard's verdicts, the monitor's own)
+# every kind a thruster's bad input is counted under (propvent.core.wire's, this guard's verdicts, the monitor's own)
 BAD = ("malformed", "nan", "out_of_range", "replayed", "far_jump", "foreign_stream", "missing_input", "truth_bad",
        "errors", "suspect", "flooded", "wrong_rate")
 
@@ -131,7 +131,7 @@ class StreamGuard:
 
     def update(self, m, now: int) -> tuple[Verdict, object]:
         """(verdict, the message to keep): m itself, or, when its first samples are already held
-        (`overlap`), its tail past the newest (core.wire Motor.tail), judged in turn (`held` says how many
+        (`overlap`), its tail past the newest (propvent.core.wire Motor.tail), judged in turn (`held` says how many
         samples it lost at the front)."""
         v = self._judge(m, now)
         if v.kind == "overlap":
@@ -246,12 +246,12 @@ class FloodBudget:
         return False
 
 
-_HEAD = (b"\x89\xa1v\x02\xa3sid", b"\x8a\xa1v\x02\xa3sid")    # core.wire.encode_motor's first fields
+_HEAD = (b"\x89\xa1v\x02\xa3sid", b"\x8a\xa1v\x02\xa3sid")    # propvent.core.wire.encode_motor's first fields
 _INT = {0xcc: (1, ">B"), 0xcd: (2, ">H"), 0xce: (4, ">I"), 0xcf: (8, ">Q")}
 
 
 def peek_sid(payload: bytes) -> int | None:
-    """The stream id of a motor message as core.wire writes it, without decoding (None: another layout)."""
+    """The stream id of a motor message as propvent.core.wire writes it, without decoding (None: another layout)."""
     if len(payload) < 9 or payload[:8] not in _HEAD:
         return None
     t = payload[8]

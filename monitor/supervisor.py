@@ -2,7 +2,7 @@
 
 A cold monitor start costs 2.6-4.7 s on an idle 2-core VM and 8.9 s on a loaded one (imports, model
 load, classifier compile check, filter design), while the drive waits in its fallback mode. A
-supervisor does that once (monitor.chains.Prepared), then forks each monitor incarnation from the
+supervisor does that once (propvent.monitor.chains.Prepared), then forks each monitor incarnation from the
 prepared process: the child opens its own Zenoh session, declares its liveliness token and serves;
 when it dies (kill -9, a crash, an exception) the supervisor forks the next one at once, so a restart
 costs a fork and a session (~0.1-0.3 s), not the start-up. Nothing networked exists before the fork
@@ -26,7 +26,7 @@ import signal
 import sys
 import time
 
-from core.realtime import die_with_parent
+from ..core.realtime import die_with_parent
 
 log = logging.getLogger("propvent.monitor")
 

@@ -1,13 +1,13 @@
-"""One thruster's monitor (`Monitor`): the service around its detection loop (monitor/detector.py).
+"""One thruster's monitor (`Monitor`): the service around its detection loop (chain/detector.py).
 
 Receives its motor messages (`process`, or `accept` then the detector then `decide` when a process
 runs its thrusters as one block: monitor/inbox.py), judges each against its stream, runs the
 features, classifier and strategy of its Detector per sample, commands the drive and publishes its
 state; it scores the predicted states against the simulator's truth (monitor/thruster_truth.py) and
-records to Rerun (monitor/thruster_recording.py). No transport: monitor.live.run adds Zenoh.
+records to Rerun (monitor/thruster_recording.py). No transport: propvent.monitor.live.run adds Zenoh.
 
 Hostile input changes nothing (docs/wire.md, "What a receiver does"):
-- every field is bounded by core.wire before use; a bad message is counted by kind and skipped;
+- every field is bounded by propvent.core.wire before use; a bad message is counted by kind and skipped;
   an unexpected error while handling one message is counted ("errors") and logged, and the loop
   goes on;
 - a stream is its plant incarnation's random id (sid). Only a new sid, accepted once the current
@@ -30,17 +30,17 @@ import time
 
 import numpy as np
 
-from core import config, wire
-from core.constants import WARMING
-from core.series import Histogram
-from chain.classifier import Classifier
-from chain.detector import Detector
-from chain.model_file import check_pipeline, load_model, settings_for
-from chain.pipeline import NO_MRU, PipelineBank, PipelineSettings
-from monitor.inbox import features_of
-from monitor.stream_guard import BAD, StreamGuard
-from monitor.thruster_recording import ThrusterRecording
-from monitor.thruster_truth import TruthScoring
+from ..core import config, wire
+from ..core.constants import WARMING
+from ..core.series import Histogram
+from ..chain.classifier import Classifier
+from ..chain.detector import Detector
+from ..chain.model_file import check_pipeline, load_model, settings_for
+from ..chain.pipeline import NO_MRU, PipelineBank, PipelineSettings
+from .inbox import features_of
+from .stream_guard import BAD, StreamGuard
+from .thruster_recording import ThrusterRecording
+from .thruster_truth import TruthScoring
 
 log = logging.getLogger("propvent.monitor")
 STAGES = ("decode", "features", "classifier", "strategy", "publish", "logging")
@@ -59,7 +59,7 @@ def ring_write(ring: array.array, k0: int, values: bytes) -> None:
 class Monitor(TruthScoring, ThrusterRecording):
     """One thruster's monitor. Transport-free core: `process(payload)` for motor messages,
     `on_truth(payload)` for truth (monitor/thruster_truth.py), `tick(now_ns)` for time-driven work;
-    the recording is monitor/thruster_recording.py; monitor.live.run adds the Zenoh loop."""
+    the recording is monitor/thruster_recording.py; propvent.monitor.live.run adds the Zenoh loop."""
 
     def __init__(self, model_path, strategy="predict", recorder=None, settings: PipelineSettings | None = None,
                  publish_cmd=None, publish_state=None, decimate_state=10, classifier: Classifier | None = None,
@@ -70,7 +70,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         it is stateless between calls), else built here. sid: the monitor incarnation's id (one per
         process, in every command, state and heartbeat). settings: the pipeline's (default: the
         configured settings of the model's own feature set; a model trained with others is refused).
-        trigger: (Classifier, threshold) of the horizon strategy (monitor.model_file.load_trigger).
+        trigger: (Classifier, threshold) of the horizon strategy (propvent.chain.model_file.load_trigger).
         entity: this thruster's root in the recording ("fantasy/pod1"; default: name). log_every: record every
         k-th sample of the dense series (default configs/runtime.toml [monitor] recording_decimate).
         bank, row: the feature pipeline this thruster's filters live in, as its row `row` (the thrusters
@@ -93,7 +93,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
         self.strategy_name = strategy
         self.stage_ns = dict.fromkeys(STAGES, 0)
-        # the detection loop (monitor/detector.py): one per model chain, this thruster's row of its bank
+        # the detection loop (chain/detector.py): one per model chain, this thruster's row of its bank
         if chains is not None:
             self.detectors = {k: Detector(strategy, c.settings, c.classifier, c.trigger, c.bank, row,
                                           stage_ns=self.stage_ns, name=name) for k, c in chains.items()}
@@ -159,7 +159,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         return self.det.classifier
 
     @classifier.setter
-    def classifier(self, clf):           # another backend of the same model (monitor/bench_classifier.py)
+    def classifier(self, clf):           # another backend of the same model (propvent/bench_classifier.py)
         self.det.classifier = clf
 
     # --- streams ---------------------------------------------------------------------------------
@@ -330,7 +330,7 @@ class Monitor(TruthScoring, ThrusterRecording):
 
     def decide(self, m: wire.Motor, FS, RMS, PS) -> None:
         """The samples of one accepted message, in order, from their features and class probabilities:
-        the detector's strategy (monitor/detector.py), then a command for each sample that decided one
+        the detector's strategy (chain/detector.py), then a command for each sample that decided one
         and states published every `decimate`-th sample, then per message the accuracy rings, counts,
         latency (each sample's scheduled time to the decision of the message's last sample) and the
         recording."""

@@ -1,4 +1,4 @@
-"""A thruster's recording (`ThrusterRecording`, a part of monitor.thruster.Monitor): the dense series
+"""A thruster's recording (`ThrusterRecording`, a part of propvent.monitor.thruster.Monitor): the dense series
 in batches of LOG_BATCH rows, the predicted and true state lanes, the events (ventilation onsets,
 each episode's outcome, every switch and whether it was justified, plant fail-safes), the bad-input
 counts per second and the final summary, on the recorder's three timelines (docs/recordings.md).
@@ -9,10 +9,10 @@ import time
 
 import numpy as np
 
-from core.constants import FULL, STATE_SHORT
-from chain.features import forecast_names
-from monitor.stream_guard import BAD
-from monitor.thruster_truth import STATE_OF_LEVEL
+from ..core.constants import FULL, STATE_SHORT
+from ..chain.features import forecast_names
+from .stream_guard import BAD
+from .thruster_truth import STATE_OF_LEVEL
 
 LOG_BATCH = 100  # samples per Recorder.log_rows call
 # one buffer row per logged sample: seq, sim_time, the monitor's CLOCK_MONOTONIC when it processed the sample
@@ -73,7 +73,7 @@ class ThrusterRecording:
     def attach_recorder(self, recorder, entity: str | None = None) -> None:
         """Log this thruster to `recorder` under `entity` (default self.entity: "<vessel>/<thruster>"):
         the static series styles (names, one colour per state) are sent now, once."""
-        from monitor.recording_layout import series_styles
+        from .recording_layout import series_styles
         self.recorder = recorder
         if entity is not None:
             self.entity = entity

@@ -1,4 +1,4 @@
-"""A thruster's score against the simulator's truth (`TruthScoring`, a part of monitor.thruster.Monitor):
+"""A thruster's score against the simulator's truth (`TruthScoring`, a part of propvent.monitor.thruster.Monitor):
 truth messages fill the true-state rings beside the predicted ones (accuracy from the stream's first
 sample, a warm-up sample counted as no decision) and judge each adverse episode (ineffective: no full
 ventilation in it). Truth is simulation only; nothing here feeds back into a decision."""
@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core import wire
-from core.constants import WARMING, state_known_at_once
-from core.series import ineffective_episode
+from ..core import wire
+from ..core.constants import WARMING, state_known_at_once
+from ..core.series import ineffective_episode
 
 STATE_OF_LEVEL = np.array([state_known_at_once(lv) for lv in range(3)], np.int8)   # level -> state (0 = pending)
 

@@ -32,8 +32,8 @@ def kernel():
         return _kernel
     if numba is None:
         raise RuntimeError("the compiled plant needs numba: pip install -e '.[fast]'")
-    from plant_sim import physics as ph
-    from plant_sim import control
+    from . import physics as ph
+    from . import control
     jit = numba.njit(cache=True)
     f = {name: jit(getattr(ph, name)) for name in (
         "propeller_inflow", "advance_ratio", "open_water_coefficient", "propeller_thrust", "inception_submergence",

@@ -1,6 +1,6 @@
 """Batch generator: all conditions stepped together as arrays, one Parquet file per condition.
 
-Same model code as the real-time publisher (plant_sim.plant.Plant); for the same seed a condition's
+Same model code as the real-time publisher (propvent.plant_sim.plant.Plant); for the same seed a condition's
 samples do not depend on the block size or on which other conditions run beside it.
 """
 from __future__ import annotations
@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from core.conditions import Condition
-from core.constants import MODES
-from chain.debounce import DebouncedSwitch
-from plant_sim.plant import Plant, condition_seed
-from plant_sim.truth import category, label_states
+from ..core.conditions import Condition
+from ..core.constants import MODES
+from ..chain.debounce import DebouncedSwitch
+from .plant import Plant, condition_seed
+from .truth import category, label_states
 
 # acc_z_stern [m/s^2, z up] and pitch_rate [rad/s, bow-up positive]: the motion reference unit at the stern
 # (measured, with its noise and bias; configs/plant.toml [sensors])
@@ -142,7 +142,7 @@ def state_shares(state) -> dict:
 def write_dataset(out_dir, params, conditions: list[Condition], duration, rate=1000.0, sea="regular", seed=0,
                   progress=True, jobs=1) -> dict:
     """Simulate and write <out_dir>/cond_XX_<sea>.parquet plus manifest.json; returns the manifest."""
-    from core import config
+    from ..core import config
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -205,7 +205,7 @@ def read_condition(path) -> dict:
 
 
 def _numba() -> bool:
-    from plant_sim import compiled
+    from . import compiled
     return compiled.available()
 
 

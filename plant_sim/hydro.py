@@ -1,11 +1,11 @@
-"""Panel-method check of the heave/pitch model: `python -m plant_sim.hydro` (needs the optional extra
+"""Panel-method check of the heave/pitch model: `python -m propvent.plant_sim.hydro` (needs the optional extra
 `pip install -e '.[hydro]'`, capytaine 3.0).
 
 It solves the linear radiation and diffraction problems with capytaine (a 3-D boundary element
 method on the Green function of the free surface; Ancellin & Dias 2019, JOSS 4(36):1341) for two
 documented hulls, at the encounter frequencies of 6 kn in head seas, and writes the complex heave
 and pitch responses per unit wave amplitude into `configs/hydro_panel.json` with the command that
-produced it. `[sea] hydrodynamics = "panel"` in configs/plant.toml makes plant_sim.sea use that
+produced it. `[sea] hydrodynamics = "panel"` in configs/plant.toml makes propvent.plant_sim.sea use that
 table (for the hull named by `[sea] panel_hull`) instead of the closed form of Jensen et al. (2004);
 the plant then needs only the committed table, not capytaine.
 
@@ -180,14 +180,14 @@ def excitation(body, dif, dofs):
 
 def default_omegas():
     """Absolute wave frequencies: the four periods of Table 1 plus a grid 0.25-1.2 rad/s (above that
-    the responses are below 2 % of the wave and the closed form is used; plant_sim.sea)."""
+    the responses are below 2 % of the wave and the closed form is used; propvent.plant_sim.sea)."""
     grid = np.round(np.arange(0.25, 1.2001, 0.05), 3)
     table1 = 2 * np.pi / np.array([15.0, 13.0, 11.0, 9.0])
     return np.unique(np.concatenate([grid, table1]))
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m plant_sim.hydro", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m propvent.plant_sim.hydro", description=__doc__.split("\n")[0])
     ap.add_argument("--hulls", default="box,hull", help="box, hull or both (comma-separated)")
     ap.add_argument("--out", default=None, help=f"output file (default configs/{TABLE})")
     ap.add_argument("--omegas", default=None, help="comma-separated wave frequencies [rad/s] (default: grid)")
@@ -195,14 +195,14 @@ def main(argv=None):
     try:
         import capytaine  # noqa: F401
     except ImportError:
-        raise SystemExit("plant_sim.hydro needs capytaine: pip install -e '.[hydro]'")
+        raise SystemExit("propvent.plant_sim.hydro needs capytaine: pip install -e '.[hydro]'")
     import capytaine
-    from core import config
+    from ..core import config
     params = config.plant_params()
     omegas = default_omegas() if a.omegas is None else np.array([float(v) for v in a.omegas.split(",")])
     t0 = time.perf_counter()
     out = {"kind": "propvent-hydro-panel",
-           "command": "python -m plant_sim.hydro " + " ".join(shlex.quote(s) for s in (argv if argv is not None else sys.argv[1:])),
+           "command": "python -m propvent.plant_sim.hydro " + " ".join(shlex.quote(s) for s in (argv if argv is not None else sys.argv[1:])),
            "solver": f"capytaine {capytaine.__version__}", "speed_kn": params["ship"]["speed_kn"],
            "wave_direction": "head seas (pi)", "conventions": __doc__.split("Conventions of the table: ")[1].strip(),
            "hulls": {}}

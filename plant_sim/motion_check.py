@@ -2,7 +2,7 @@
 wave amplitude (closed form with and without the excitation's phase, panel method on Jensen's box and on
 the ship-shaped hull), and the minimum submergence h/R per Table 1 condition, closed form vs panel.
 
-    python -m plant_sim.motion_check [--duration-regular 120] [--duration-irregular 600] [--seed 0]
+    python -m propvent.plant_sim.motion_check [--duration-regular 120] [--duration-irregular 600] [--seed 0]
 
 Only the exogenous (wave-driven) signals: no shaft dynamics, so the minimum h/R is what the sea does to
 the propeller, before ventilation or control. Sign conventions: z up, pitch bow-up positive, x_p < 0 aft
@@ -14,10 +14,10 @@ import copy
 
 import numpy as np
 
-from core import conditions, config
-from plant_sim import physics as ph
-from plant_sim.plant import Plant
-from plant_sim.sea import SeaResponse, regular_components
+from ..core import conditions, config
+from . import physics as ph
+from .plant import Plant
+from .sea import SeaResponse, regular_components
 
 PERIODS = (9.0, 11.0, 13.0, 15.0)
 HYDRO = (("jensen", "hull"), ("panel", "box"), ("panel", "hull"))   # (hydrodynamics, panel hull)
@@ -55,7 +55,7 @@ def min_submergence(sea: str, duration: float, seed: int = 0, hydro: str = "jens
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m plant_sim.motion_check", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m propvent.plant_sim.motion_check", description=__doc__.split("\n")[0])
     ap.add_argument("--duration-regular", type=float, default=120.0, help="s of regular sea per condition")
     ap.add_argument("--duration-irregular", type=float, default=600.0, help="s of irregular sea per condition")
     ap.add_argument("--seed", type=int, default=0)

@@ -11,7 +11,7 @@ import numpy as np
 
 # the drive's data-sheet constants, derived once for the plant and the monitor alike (issue 17: the same
 # bits on every machine)
-from chain.drive import fit_open_water, open_water_coefficient, pmsm_flux_linkage  # noqa: F401
+from ..chain.drive import fit_open_water, open_water_coefficient, pmsm_flux_linkage  # noqa: F401
 
 # --- Electric propulsion system (section 2.1) -------------------------------------------------
 
@@ -257,7 +257,7 @@ def wave_inflow_amplitude(orbital_factor, omega, h_a, k, z_p, chi):
 
 def propeller_inflow(u, w_p, va_wave):
     """Eq. (11): V_a = u (1 - w_p) + the wave part [m/s]; the wave part is the sum over components of
-    wave_inflow_amplitude times the cosine of the elevation's phase at the propeller (plant_sim.sea)."""
+    wave_inflow_amplitude times the cosine of the elevation's phase at the propeller (propvent.plant_sim.sea)."""
     return u * (1.0 - w_p) + va_wave
 
 

@@ -16,21 +16,21 @@ Control (issue 2, results in docs/results.md "The plant"):
   `transition_time`; the PI integrator tracks the applied torque once adverse mode is fully active
   (blend lam = 1), so the return to normal starts from the applied torque and is bumpless.
 
-`Plant.step` is a loop over samples that calls the equation functions of plant_sim.physics and the
-controller functions of plant_sim.control, all elementwise on arrays over conditions (plain arithmetic, no Python
+`Plant.step` is a loop over samples that calls the equation functions of propvent.plant_sim.physics and the
+controller functions of propvent.plant_sim.control, all elementwise on arrays over conditions (plain arithmetic, no Python
 objects), so the loop can later be compiled unchanged.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from core.conditions import Condition
-from core.constants import KN, MODES
-from plant_sim import physics as ph
-from plant_sim.control import (adverse_speed_band, anti_spin_command, blended_command, mode_blend_step,
+from ..core.conditions import Condition
+from ..core.constants import KN, MODES
+from . import physics as ph
+from .control import (adverse_speed_band, anti_spin_command, blended_command, mode_blend_step,
                                pi_integrator_step, power_reference_step, speed_pi_command)
-from plant_sim.sea import SeaResponse, irregular_components, regular_components
-from plant_sim.truth import ventilation_level
+from .sea import SeaResponse, irregular_components, regular_components
+from .truth import ventilation_level
 
 
 def condition_seed(seed: int, cond: Condition, sea: str) -> np.random.SeedSequence:
@@ -49,7 +49,7 @@ class Plant:
         equations compiled, plant_sim/compiled.py, optional extra [fast]), or "auto" (numba if installed)."""
         if sea not in ("regular", "irregular"):
             raise ValueError(f"sea must be 'regular' or 'irregular', not {sea!r}")
-        from plant_sim import compiled
+        from . import compiled
         if backend == "auto":
             backend = "numba" if compiled.available() else "numpy"
         if backend not in ("numpy", "numba"):
@@ -88,7 +88,7 @@ class Plant:
             cal = np.random.default_rng(s_cal)
             self.gain.append(1.0 + sen["current_gain_error"] * cal.standard_normal(3))
             self.offset.append(sen["current_offset"] * motor["I_rated_rms"] * cal.standard_normal(3))
-            # motion reference unit: its own child seed (index 5; 4 is plant_sim.dataset's switching
+            # motion reference unit: its own child seed (index 5; 4 is propvent.plant_sim.dataset's switching
             # schedule), so the other signals' random streams are unchanged; biases drawn once per run
             mru = np.random.default_rng(condition_seed(seed, c, sea).spawn(6)[5])
             self.mru_bias.append(np.array([sen["mru_acc_bias"], sen["mru_rate_bias"]]) * mru.standard_normal(2))
@@ -262,7 +262,7 @@ class Plant:
 
     def _step_compiled(self, m, exo, h_over_R, beta_E, h_sec, ventilated, k) -> dict:
         """The same per-sample loop as `step`'s, compiled (plant_sim/compiled.py); k: step's locals."""
-        from plant_sim import compiled
+        from . import compiled
         n_c = self.n
         state = np.array([self.u, self.omega, self.Q_m, self.integ, self.lam, self.P_ref, self.theta, self.v,
                           self.h_on], dtype=np.float64)

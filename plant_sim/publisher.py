@@ -40,12 +40,12 @@ import time
 import numpy as np
 import zenoh
 
-from core.constants import MODES, PARTIAL
-from core.series import Histogram
-from plant_sim.plant import Plant
-from plant_sim.truth import StateLabeler
-from plant_sim.watchdog import MonitorWatch
-from core import config, net, wire
+from ..core.constants import MODES, PARTIAL
+from ..core.series import Histogram
+from .plant import Plant
+from .truth import StateLabeler
+from .watchdog import MonitorWatch
+from ..core import config, net, wire
 
 log = logging.getLogger("propvent.sim")
 

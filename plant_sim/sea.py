@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from plant_sim import physics as ph
+from . import physics as ph
 
 HEAD_SEAS = np.pi  # chi, relative wave direction
 
@@ -68,7 +68,7 @@ def panel_table(hull: str = "hull", name: str = "hydro_panel.json") -> dict:
     omega [rad/s], heave [m/m] and pitch [rad/m] complex RAOs relative to the elevation at midship
     (convention Re(c e^{+i omega_e t}), pitch bow-up), orbital_ratio complex (None for the box)."""
     import json
-    from core import config
+    from ..core import config
     doc = json.loads(config.config_path(name).read_text())
     if hull not in doc["hulls"]:
         raise KeyError(f"hull {hull!r} not in configs/{name} (has {', '.join(doc['hulls'])})")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.constants import FULL, NONE, PARTIAL, state_known_at_once
+from ..core.constants import FULL, NONE, PARTIAL, state_known_at_once
 
 _KNOWN = np.array([state_known_at_once(lv) for lv in (NONE, PARTIAL, FULL)], np.int8)  # level -> state, 0 = pending
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import collections
 
-from core import wire
+from ..core import wire
 
 
 class MonitorWatch:

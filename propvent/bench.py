@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core import config, net, realtime, wire
-from core.series import percentiles
+from propvent.core import config, net, realtime, wire
+from propvent.core.series import percentiles
 from propvent.bench_report import latency_figure, markdown, ratio_targets, sustained
 from propvent.demo import propvent_cmd
 
@@ -174,7 +174,7 @@ def with_floor(run: dict, floor: dict | None) -> dict:
 
 
 def _plant_stats(run: dict) -> dict:
-    """A bench run's plant figures in the plant's own statistics' names (core.realtime.plant_evidence)."""
+    """A bench run's plant figures in the plant's own statistics' names (propvent.core.realtime.plant_evidence)."""
     lat = run.get("publisher_lateness_us") or {}
     return {"lateness_us_p50": lat.get("p50"), "lateness_us_p99": lat.get("p99"), "failsafes": run.get("plant_failsafes", 0)}
 
@@ -315,8 +315,8 @@ def input_cost(model, n=3000, record=True) -> dict:
     import random
     import tempfile
 
-    from monitor.thruster import Monitor
-    from monitor.recording import Recorder
+    from propvent.monitor.thruster import Monitor
+    from propvent.monitor.recording import Recorder
     from propvent.drill.attacks import hostile
     rec = Recorder(Path(tempfile.mkdtemp()) / "cost.rrd", segment_s=60.0) if record else None
     mon = Monitor(config.model_path(model), "predict", recorder=rec, publish_state=lambda b: None,
@@ -354,7 +354,7 @@ def main(a) -> int:
     counts = [int(k) for k in a.thrusters.split(",")]
     batches = [int(b) for b in a.batch.split(",")] if a.batch else []
     modes = a.receive.split(",")
-    from monitor.inbox import RECEIVE
+    from propvent.monitor.inbox import RECEIVE
     if any(m not in RECEIVE for m in modes):
         raise SystemExit(f"propvent bench: --receive takes {', '.join(RECEIVE)} (comma-separated), not {a.receive!r}")
     out = Path(a.out)

@@ -20,14 +20,14 @@ Rows:
   Classifier[onnx]      pre-bound io_binding ([onnx] extra)
   compiled one          Classifier[compiled].predict_proba_one(list): what the monitor pays
 
---monitor-path instead feeds 5000 encoded samples through `monitor.thruster.Monitor.process` (decode,
+--monitor-path instead feeds 5000 encoded samples through `propvent.monitor.thruster.Monitor.process` (decode,
 pipeline, classifier, strategy, decimated state publishing into a no-op) with the given model, once
 per exact backend, and prints the per-stage cost per sample: the call in its real surroundings.
 
 --rows-vs-block times the model's compiled classifier on one row (`predict_proba_one`) against one
 call per block of 10 / 40 / 400 rows (`predict_proba`), in us per row.
 
---blocks runs the monitor's one detection loop on real plant streams (plant_sim.plant.Plant, K
+--blocks runs the monitor's one detection loop on real plant streams (propvent.plant_sim.plant.Plant, K
 conditions): chain/detector.py `step_block` over K Detectors on (K, n) blocks (the pipeline bank, one
 classifier call per block, the strategies per sample), as the live monitor calls it, and prints us per
 sample per stage for every K and n (wall clock; "cpu": the thread's CPU time over the same loop, which
@@ -45,7 +45,7 @@ import time
 import numpy as np
 import xgboost as xgb
 
-from chain.classifier import Classifier, onnx_available
+from propvent.chain.classifier import Classifier, onnx_available
 
 N_FEATURES, N_CLASSES = 4, 4
 
@@ -126,8 +126,8 @@ def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple
 
 def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: int = 1000) -> dict:
     """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying."""
-    from monitor.thruster import Monitor
-    from core import wire
+    from propvent.monitor.thruster import Monitor
+    from propvent.core import wire
 
     mon = Monitor(model, "predict", publish_state=lambda b: None, publish_cmd=lambda b: None)
     mon.classifier = Classifier(mon.classifier._booster, backend=backend)
@@ -150,7 +150,7 @@ def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: 
 def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total: int = 4000) -> list[tuple]:
     """(what, us per row median, p90) for the model's compiled classifier: one row per call
     (`predict_proba_one`) and one `predict_proba` call per block of n rows."""
-    from chain.model_file import load_model, settings_for
+    from propvent.chain.model_file import load_model, settings_for
     booster, manifest, _ = load_model(model)
     clf = Classifier(booster, backend="compiled")
     X = _plant_features(4, 1000, settings=settings_for(manifest))[0].reshape(-1, clf.n_features)
@@ -166,9 +166,9 @@ def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total:
 def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0, settings=None):
     """K real plant streams (the 32 conditions, repeated), their features (with `settings`: a model's
     pipeline settings; default: the configured ones), and raw samples."""
-    from chain.pipeline import PipelineBank
-    from plant_sim.plant import Plant
-    from core import conditions, config
+    from propvent.chain.pipeline import PipelineBank
+    from propvent.plant_sim.plant import Plant
+    from propvent.core import conditions, config
     conds = conditions.parse("all")
     plant = Plant(config.plant_params(), [conds[k % len(conds)] for k in range(K)], "regular", seed, 1000.0)
     out = plant.step(warmup + samples)
@@ -185,9 +185,9 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     "horizon": with the shipped trigger model of the model's feature set, as the live monitor builds it.
     "strategy" is the loop's time less the pipeline's and the classifier's (the decisions and the
     loop's own Python)."""
-    from chain.detector import Detector, step_block
-    from chain.model_file import check_trigger, load_model, settings_for, shipped_name
-    from chain.pipeline import PipelineBank
+    from propvent.chain.detector import Detector, step_block
+    from propvent.chain.model_file import check_trigger, load_model, settings_for, shipped_name
+    from propvent.chain.pipeline import PipelineBank
 
     booster, manifest, _ = load_model(model)       # checked against, and run with, the model's own feature set
     settings = settings_for(manifest)

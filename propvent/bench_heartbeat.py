@@ -7,7 +7,7 @@ for `--duration` s, once per variant:
 - express-thread: express heartbeats (the kind before this fix) from a thread, beside a main thread
   that keeps the interpreter lock busy the way the monitor's loop does;
 - batched-thread: the product's sender (monitor/heartbeat.py `Heartbeat.start(session)`, the kind
-  core.net.publisher "heartbeat") as a thread beside that main thread, which marks it alive;
+  propvent.core.net.publisher "heartbeat") as a thread beside that main thread, which marks it alive;
 - batched-process: the product's forked sender (`Heartbeat.start()`) beside that main thread.
 
 Prints, per variant and key, heartbeats received of sent and gaps longer than `heartbeat_timeout`
@@ -26,8 +26,8 @@ import time
 import numpy as np
 import zenoh
 
-from core import config, net, wire
-from monitor.heartbeat import Heartbeat
+from propvent.core import config, net, wire
+from propvent.monitor.heartbeat import Heartbeat
 
 VARIANTS = ("express-thread", "batched-thread", "batched-process")
 

@@ -8,9 +8,9 @@ import shutil
 import time
 from pathlib import Path
 
-from core import conditions, config
-from plant_sim import compiled
-from plant_sim.dataset import simulate_parallel
+from propvent.core import conditions, config
+from propvent.plant_sim import compiled
+from propvent.plant_sim.dataset import simulate_parallel
 
 
 def _summary(c, cols) -> dict:
@@ -44,7 +44,7 @@ def soak_main(a):
     --rate, received by a plain Zenoh subscriber here: sequence gaps, rate held, lateness."""
     import subprocess
 
-    from core import net, wire
+    from propvent.core import net, wire
     import tempfile
 
     from propvent.demo import propvent_cmd

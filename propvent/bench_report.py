@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core import config, realtime
+from propvent.core import config, realtime
 
 
 # The issue's three ratio targets (issue 18), each at its shape (rate Hz, thrusters, batch).
@@ -78,7 +78,7 @@ def _p(d, key="p50"):
 
 
 def markdown(res) -> str:
-    from core.markdown import table
+    from propvent.core.markdown import table
     lines = ["# propvent latency benchmark", "",
              f"Machine: {res['machine']}. Command: `{res['command']}`. Duration {res['duration_s']:g} s per run. "
              "All latencies from each sample's scheduled time; p50 / p99 in microseconds. `receive`: how the "
@@ -177,7 +177,7 @@ def latency_figure(runs: list[dict], path: Path) -> Path | None:
     """The latency CDF of every run (sample's scheduled time to the monitor's output), if matplotlib
     is installed (the [reports] extra; it also comes with filterpy)."""
     try:
-        from training import figures
+        from propvent.training import figures
         figures.plt()
     except RuntimeError:
         print("bench: no matplotlib, no latency CDF (pip install -e '.[reports]')", file=sys.stderr)

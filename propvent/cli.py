@@ -21,19 +21,19 @@ from propvent.options import SEAS
 COMMANDS = {
     "demo": ("plant + monitor over Zenoh in closed loop, Rerun recording, summary", options.demo, "propvent.demo:main"),
     "sim": ("real-time plant: publishes motor samples over Zenoh, obeys switch commands", options.sim, "propvent.cli:run_sim"),
-    "monitor": ("live monitor: classify every sample, switch, log to Rerun", options.monitor, "monitor.live:main"),
+    "monitor": ("live monitor: classify every sample, switch, log to Rerun", options.monitor, "propvent.monitor.live:main"),
     "router": ("the Zenoh router the others connect to: user/password authentication, access control "
                "(--write-zenohd: the same as a zenohd config)", options.router, "propvent.router:main"),
     "watch": ("the observer: live states, commands, plant modes and fail-safes, one line each", options.watch,
               "propvent.watch:main"),
     "review": ("open a Rerun recording (--web: in a browser, for a machine without a display), or --summary to print "
-               "what it holds and its events", options.review, "monitor.review:cmd_review"),
+               "what it holds and its events", options.review, "propvent.monitor.review:cmd_review"),
     "dataset": ("batch-generate Parquet datasets", options.dataset, "propvent.cli:run_dataset"),
-    "tune": ("POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)", options.tune, "training.tune:tune_main"),
-    "train": ("fit and save a model with its manifest", options.train, "training.tune:train_main"),
-    "evaluate": ("paper tables, honest splits, leave-one-condition-out, any sea state", options.evaluate, "training.evaluate:main"),
+    "tune": ("POA/PSO/GA/TPE/random hyperparameter search (Optuna trial store)", options.tune, "propvent.training.tune:tune_main"),
+    "train": ("fit and save a model with its manifest", options.train, "propvent.training.tune:train_main"),
+    "evaluate": ("paper tables, honest splits, leave-one-condition-out, any sea state", options.evaluate, "propvent.training.evaluate:main"),
     "control-eval": ("closed-loop comparison of switching strategies on the batch plant", options.control_eval,
-                     "training.control_eval:main"),
+                     "propvent.training.control_eval:main"),
     "drill": ("fault drill: floods, forged commands, kill -9 and restarts of plant, monitor and router", options.drill,
               "propvent.drill:main"),
     "credentials": ("write users, the router's password file and access control, and one client config per identity "
@@ -57,7 +57,7 @@ class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescription
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from core import config
+    from propvent.core import config
     rt = config.load("runtime.toml")
     ap = argparse.ArgumentParser(prog="propvent", formatter_class=_Formatter,
                                  description="Real-time identification and prediction of propeller ventilation "
@@ -74,8 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_sim(a) -> int:
-    from core import conditions, config
-    from plant_sim import publisher
+    from propvent.core import conditions, config
+    from propvent.plant_sim import publisher
     if a.listen is None and a.connect is None:
         a.listen = config.load("runtime.toml")["zenoh"]["default_endpoint"]
     return publisher.main(a, config.plant_params(), conditions.parse(a.condition)[0])
@@ -84,7 +84,7 @@ def run_sim(a) -> int:
 def run_credentials(a) -> int:
     import json
     from pathlib import Path
-    from core import net
+    from propvent.core import net
     d = Path(a.dir)
     if d.exists() and (not d.is_dir() or any(d.iterdir())):
         raise ValueError(f"{d} exists and is not an empty folder: credentials are only written into a new one")
@@ -100,8 +100,8 @@ def run_credentials(a) -> int:
 
 
 def run_dataset(a) -> int:
-    from core import conditions, config
-    from plant_sim.dataset import write_dataset
+    from propvent.core import conditions, config
+    from propvent.plant_sim.dataset import write_dataset
     conds = conditions.parse(a.conditions)
     for sea in (SEAS if a.sea == "both" else (a.sea,)):
         m = write_dataset(a.out, config.plant_params(), conds, a.duration, a.rate, sea, a.seed, jobs=a.jobs)
@@ -137,7 +137,7 @@ def main(argv=None) -> int:
     _configs_flag(argv)
     try:
         if os.environ.get("PROPVENT_CONFIGS"):
-            from core import config
+            from propvent.core import config
             config.check_configs_dir(os.environ["PROPVENT_CONFIGS"])
         ap = build_parser()
     except (FileNotFoundError, ValueError) as e:
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
         ap.print_help()
         return 0
     if getattr(args, "wait_forever", False) or getattr(args, "connect_retry", None) is not None:
-        from core import net
+        from propvent.core import net
         net.set_connect_retry(math.inf if args.wait_forever else args.connect_retry)
     module, func = args.run.split(":")
     try:

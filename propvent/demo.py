@@ -2,7 +2,7 @@
 authentication and access control on.
 
 Before it starts anything the demo checks its arguments and loads the model (a bad one fails within
-seconds, exit code 2). It then writes throw-away credentials (core.net.make_credentials: random
+seconds, exit code 2). It then writes throw-away credentials (propvent.core.net.make_credentials: random
 passwords for the users monitor, plant and observer, files 0600 in a fresh 0700 folder), hosts a
 Zenoh router on `--listen` that authenticates every client and enforces configs/acl.json5 (only the
 monitor may command the drive, only the plant may publish samples), and starts the monitor and the
@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from core import config, net, realtime
-from monitor.live_summary import warmup_note
+from propvent.core import config, net, realtime
+from propvent.monitor.live_summary import warmup_note
 
 
 def propvent_cmd(*args):
@@ -74,14 +74,14 @@ def check_model(model, strategy: str = "predict", trigger_model=None, duration: 
     """Load the model now (manifest, pipeline settings, the booster), and for the horizon strategy its
     trigger model: ValueError / FileNotFoundError with one line naming the file, before anything is
     started. Returns the model's path and the monitor arguments that name it and the trigger. Neither
-    given: the monitor's model follows the stream (monitor.chains.stream_chains, both checked here), no
+    given: the monitor's model follows the stream (propvent.monitor.chains.stream_chains, both checked here), no
     arguments; unless the run (`duration` s) is not longer than the MRU model's warm-up (12.5 s: the
     forecaster's 12 s of MRU history), where it would decide nothing: then the drive-only model, and `say`
     tells why."""
-    from chain.classifier import Classifier
-    from chain.model_file import check_trigger, load_model, settings_for, shipped_name
+    from propvent.chain.classifier import Classifier
+    from propvent.chain.model_file import check_trigger, load_model, settings_for, shipped_name
     if model is None and trigger_model is None:
-        from monitor.chains import stream_chains
+        from propvent.monitor.chains import stream_chains
         chains = stream_chains(strategy, 1)
         warm = chains["mru"].settings.warmup_seconds
         if duration is None or duration > warm:

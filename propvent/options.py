@@ -58,7 +58,7 @@ def positive_list(kind):
 
 def key_chunk(text: str) -> str:
     """One key-expression chunk for --match ('*', 'pod1$*'): no '/', as long as a thruster name at most."""
-    from core import wire
+    from propvent.core import wire
     if not text or "/" in text or len(text) > wire.MAX_NAME or not text.isprintable() or " " in text:
         raise argparse.ArgumentTypeError(f"{text!r}: one key-expression chunk ('*', 'pod$*'), without '/'")
     return text
@@ -67,7 +67,7 @@ def key_chunk(text: str) -> str:
 def thruster_name(text: str) -> str:
     """One thruster name (one key-expression chunk, wire.valid_thruster_name): 'po/d*' is refused here,
     in one line, not by Zenoh with a traceback."""
-    from core import wire
+    from propvent.core import wire
     if not wire.valid_thruster_name(text):
         raise argparse.ArgumentTypeError(f"{text!r}: a thruster name is 1-{wire.MAX_NAME} printable characters "
                                          "without '/', '*', '$', '?', '#' or spaces (pod1)")
@@ -76,7 +76,7 @@ def thruster_name(text: str) -> str:
 
 def batch_size(text: str) -> int:
     """Samples per motor message: 1 .. configs/runtime.toml [wire] max_batch (what a receiver accepts)."""
-    from core import wire
+    from propvent.core import wire
     v = positive_int(text)
     if v > wire.MAX_BATCH:
         raise argparse.ArgumentTypeError(f"{text!r}: at most {wire.MAX_BATCH} samples per message "
@@ -86,7 +86,7 @@ def batch_size(text: str) -> int:
 
 def thruster_list(text: str) -> list[str]:
     """'pod1,pod2': distinct names usable as one key-expression chunk (no '/', '*', '$', '?', '#')."""
-    from core import wire
+    from propvent.core import wire
     names = [n.strip() for n in text.split(",")]
     for n in names:
         if not wire.valid_thruster_name(n):
@@ -99,7 +99,7 @@ def thruster_list(text: str) -> list[str]:
 def condition_spec(many: bool):
     """A condition string checked now ('3', 'all', '1,5,26', 'wind=20,period=12,hs=5.25')."""
     def check(text: str) -> str:
-        from core import conditions
+        from propvent.core import conditions
         try:
             conds = conditions.parse(text)
         except ValueError as e:
@@ -196,7 +196,7 @@ def bench_publisher(p, rt):
 
 
 def tune(p, rt):
-    from core import config
+    from propvent.core import config
     cfg_t = config.load("tuning.toml")
     p.add_argument("--optimizers", default="poa,pso,ga,tpe,random", help="comma list from poa,pso,ga,tpe,random")
     p.add_argument("--seeds", default=",".join(str(s) for s in cfg_t["budget"]["seeds"]),
@@ -264,14 +264,14 @@ def evaluate(p, rt):
                    help="write tradeoff.json/.md/.png to --out: missed full events, ineffective switches per full event "
                         "and lead time over the trigger's threshold and tau, the operating point marked (training/tradeoff.py)")
     g.add_argument("--broad-root", default="data/broad", metavar="DIR",
-                   help="the broad datasets (python -m training.broad data; default data/broad)")
+                   help="the broad datasets (python -m propvent.training.broad data; default data/broad)")
     g.add_argument("--tradeoff-variants", default="forecast,motion_forecast", help="feature sets of the shipped triggers")
     p.add_argument("--table5-models", nargs="?", const="", default=None, metavar="M,M",
                    help="only Table 5 of these models (no name: the shipped broad drive-only and MRU models) on --data-root")
 
 
 def control_eval(p, rt):
-    from core import config
+    from propvent.core import config
     p.add_argument("--conditions", type=condition_spec(True), default="all", help="all | 1,5,26 | wind=W,period=T,hs=H")
     p.add_argument("--sea", choices=SEAS + ("both",), default="both", help="sea model(s)")
     p.add_argument("--seeds", default=str(config.load("training.toml")["data"]["test_seed"]),
@@ -301,7 +301,7 @@ def control_eval(p, rt):
 
 
 def monitor(p, rt):
-    from core import config
+    from propvent.core import config
     p.add_argument("--model", default=None, help="model name or .ubj path (default: the shipped model)")
     p.add_argument("--strategy", choices=STRATEGIES_LIVE, default=config.load("strategy.toml")["switching"]["default"],
                    help=STRATEGY_HELP)
@@ -349,7 +349,7 @@ def monitor(p, rt):
 
 
 def demo(p, rt):
-    from core import config
+    from propvent.core import config
     p.add_argument("--condition", type=condition_spec(False), default=rt["demo"]["condition"],
                    help="Table 1 number or wind=W,period=T,hs=H")
     p.add_argument("--duration", type=positive_float, default=rt["demo"]["duration"], help="seconds the plant runs [s]")

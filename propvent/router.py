@@ -10,7 +10,7 @@ import sys
 import threading
 from pathlib import Path
 
-from core import config, net
+from propvent.core import config, net
 
 
 def main(a) -> int:

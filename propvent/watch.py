@@ -22,8 +22,8 @@ import time
 
 import zenoh
 
-from core import config, net, wire
-from core.constants import STATE_SHORT, WARMING
+from propvent.core import config, net, wire
+from propvent.core.constants import STATE_SHORT, WARMING
 
 COMMAND_EXPLAINS_S = 2.0    # s, a plant mode change this soon after a command for that mode is that command's [est]
 

@@ -35,7 +35,7 @@ CDP = int(os.environ.get("PROPVENT_PROBE_PORT", "9333"))
 
 
 def serve(rec: str) -> int:
-    from core import net
+    from propvent.core import net
     review = subprocess.Popen([sys.executable, "-m", "propvent.cli", "review", rec, "--web", "--web-port",
                                str(net.free_port()), "--grpc-port", str(net.free_port())],
                               stdout=subprocess.PIPE, text=True, start_new_session=True)

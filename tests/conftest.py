@@ -10,7 +10,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 @pytest.fixture
 def endpoint():
-    from core import net
+    from propvent.core import net
     return f"tcp/127.0.0.1:{net.free_port()}"
 
 
@@ -30,11 +30,11 @@ def run_propvent(*args, timeout=120, check=True):
 def small_model(tmp_path_factory):
     """A real XGBoost model trained in seconds on a short simulation of conditions 12 (full
     ventilation in regular seas) and 7 (partial only), through the real pipeline, saved with a real manifest."""
-    from chain.pipeline import PipelineSettings
-    from plant_sim.dataset import simulate
-    from plant_sim.truth import category
-    from core import conditions, config
-    from training import data, model
+    from propvent.chain.pipeline import PipelineSettings
+    from propvent.plant_sim.dataset import simulate
+    from propvent.plant_sim.truth import category
+    from propvent.core import conditions, config
+    from propvent.training import data, model
     cfg = data.training_config()
     settings = PipelineSettings.from_config()
     parts = []

@@ -6,10 +6,10 @@ import json
 import numpy as np
 import pytest
 
-from chain import model_file
-from chain.features import Forecast, forecast_inputs, forecast_lag_sets
-from chain.pipeline import PipelineSettings, build_stages
-from training import broad
+from propvent.chain import model_file
+from propvent.chain.features import Forecast, forecast_inputs, forecast_lag_sets
+from propvent.chain.pipeline import PipelineSettings, build_stages
+from propvent.training import broad
 
 
 def test_sea_state_draws_are_seeded_apart_and_inside_their_ranges():
@@ -84,7 +84,7 @@ def test_older_manifests_without_the_new_settings_still_load():
 
 
 def test_a_split_prints_as_one_conditions_spec(capsys):
-    from core import conditions
+    from propvent.core import conditions
     assert broad.main(["conditions", "--splits", "test"]) == 0
     spec = capsys.readouterr().out.strip()
     assert conditions.parse(spec) == [dataclasses.replace(c, application="Other") for c in broad.draw_sea_states("test")]
@@ -96,7 +96,7 @@ def test_the_tradeoff_curve_counts_missed_events_and_ineffective_switches():
     """training/broad.py tradeoff_curve (the one implementation behind the choice and `propvent evaluate
     --tradeoff`) on a hand-made stream: two full events, one warned 1 s ahead, one unwarned, and one
     warning in clean water (an ineffective switch)."""
-    from training import broad
+    from propvent.training import broad
     t = np.arange(200) * 0.1
     y = np.ones(200, int)
     y[50:60] = 3        # full event 1 at 5.0 s
@@ -113,8 +113,8 @@ def test_the_tradeoff_curve_counts_missed_events_and_ineffective_switches():
 def test_the_targets_are_in_one_place():
     """Issue 19: its targets replace issue 9's in the code; configs/targets.toml holds them, the Table 1
     trigger's false-alarm budget is read from there (the same 0.1 / min), and evaluate.py keeps no table."""
-    from core import config
-    from training import evaluate, targets
+    from propvent.core import config
+    from propvent.training import evaluate, targets
     T = targets.load()
     assert T["calm"]["false_alarms_per_min"] == 0.1 and T["warning"]["false_alarms_per_min"] == 1.0
     assert (T["warning"]["warned_mru"], T["warning"]["warned_drive"]) == (0.70, 0.30)

@@ -23,7 +23,7 @@ what it does expose, and what the tests read:
 Checked: the viewer received the whole recording (its `seq` timeline ends at the recording's last sample, and
 the selection panel counts at least the rows the .rrd files hold: a timeline's range is complete long before
 the chunks in between have arrived);
-its blueprint holds exactly the views monitor.recording.thruster_blueprint defines (name, class, origin), all
+its blueprint holds exactly the views propvent.monitor.recording.thruster_blueprint defines (name, class, origin), all
 visible, none reporting an error; each of them is laid out as a pane of at least 100 x 100 points inside the
 page and its pixels are not blank; the state lanes are drawn in the states' colours (the true lane in none and
 full ventilation, the drive mode lane in normal and adverse); the events table shows its columns and the
@@ -150,8 +150,8 @@ def decode_tree(b: bytes) -> list[dict]:
 
 @pytest.fixture(scope="module")
 def demo_recording(tmp_path_factory):
-    from core import net
-    from monitor.recording_read import recording_files, summarize_files
+    from propvent.core import net
+    from propvent.monitor.recording_read import recording_files, summarize_files
     out = tmp_path_factory.mktemp("browser")
     rec = out / "demo"
     r = subprocess.run(propvent_cmd("demo", "--duration", str(DURATION_S), "--condition", "12",
@@ -167,7 +167,7 @@ def demo_recording(tmp_path_factory):
 @pytest.fixture(scope="module")
 def web_url(demo_recording):
     """`propvent review DIR --web` on free ports, as a user runs it; stopped with SIGINT (Ctrl-C) at the end."""
-    from core import net
+    from propvent.core import net
     rec, _ = demo_recording
     proc = subprocess.Popen(propvent_cmd("review", str(rec), "--web", "--web-port", str(net.free_port()),
                                          "--grpc-port", str(net.free_port())),
@@ -219,7 +219,7 @@ class Viewer:
 
 def expected_views(thruster: str = "fantasy/pod1") -> list:
     import rerun.blueprint as rrb
-    from monitor.recording_layout import thruster_blueprint
+    from propvent.monitor.recording_layout import thruster_blueprint
 
     def walk(c):
         for x in getattr(c, "contents", None) or []:
@@ -393,7 +393,7 @@ def _lane_pixels(image, hex_colour: str, tolerance: float = 0.04) -> int:
 
 
 def test_the_state_lanes_show_the_ventilation_and_the_switch(viewer):
-    from core.constants import MODE_COLORS, STATE_COLORS
+    from propvent.core.constants import MODE_COLORS, STATE_COLORS
     tree, image = viewer["tree"], viewer["image"]
     lanes = _crop(image, panes(tree)["states: predicted, true, drive mode"], tree[0]["ppp"])
     found = {name: _lane_pixels(lanes, colour) for name, colour in

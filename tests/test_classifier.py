@@ -1,4 +1,4 @@
-"""chain.classifier: the compiled and ONNX paths must reproduce XGBoost's own probabilities (no timings here).
+"""propvent.chain.classifier: the compiled and ONNX paths must reproduce XGBoost's own probabilities (no timings here).
 
 Kinds of equality (issue 17): compiled C trees against XGBoost are two implementations: probabilities
 within classifier.VERIFY_ATOL, the same check the monitor makes at load time on every machine."""
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import xgboost as xgb
 
-from chain import classifier as clf_mod
-from chain.classifier import Classifier, ConversionError
+from propvent.chain import classifier as clf_mod
+from propvent.chain.classifier import Classifier, ConversionError
 
 N_FEATURES, N_CLASSES = 4, 4
 ATOL = 1e-5
@@ -139,7 +139,7 @@ def test_compiled_needs_a_c_compiler(booster, tmp_path, monkeypatch, caplog):
     monkeypatch.setattr(clf_mod, "C_COMPILER", "no-such-cc")
     with pytest.raises(ConversionError, match="no C compiler"):
         Classifier(booster, backend="compiled")
-    with caplog.at_level(logging.WARNING, logger="chain.classifier"):
+    with caplog.at_level(logging.WARNING, logger="propvent.chain.classifier"):
         clf = Classifier(booster, backend="auto")
     assert clf.backend == ("onnx" if HAS_ONNX else "xgboost") and "no C compiler" in clf.fallback_reason
 
@@ -168,7 +168,7 @@ def test_auto_falls_back_with_warning(booster, rows, monkeypatch, caplog):
         raise RuntimeError("converter exploded")
     monkeypatch.setattr(clf_mod, "booster_to_onnx", broken)
     monkeypatch.setattr(clf_mod, "compiled_library", broken)
-    with caplog.at_level(logging.WARNING, logger="chain.classifier"):
+    with caplog.at_level(logging.WARNING, logger="propvent.chain.classifier"):
         clf = Classifier(booster, backend="auto")
     assert clf.backend == "xgboost"
     assert "converter exploded" in clf.fallback_reason
@@ -271,7 +271,7 @@ def test_auto_without_the_onnx_extra(booster, rows, tmp_path, monkeypatch, caplo
     monkeypatch.setattr(clf_mod, "CACHE_DIR", tmp_path)
     monkeypatch.setattr(clf_mod, "C_COMPILER", "no-such-cc")
     monkeypatch.setattr(clf_mod, "onnx_available", lambda: False)
-    with caplog.at_level(logging.WARNING, logger="chain.classifier"):
+    with caplog.at_level(logging.WARNING, logger="propvent.chain.classifier"):
         clf = Classifier(booster, backend="auto")
     assert clf.backend == "xgboost"
     assert "no C compiler" in clf.fallback_reason and "pip install -e '.[onnx]'" in clf.fallback_reason
@@ -296,7 +296,7 @@ def test_a_strategy_holding_a_compiled_classifier_can_be_copied(small_model):
     """The monitor copies its fresh strategy at every stream start: the horizon strategy holds the
     classifier, whose compiled trees are a ctypes library (once a crash of `--strategy horizon`)."""
     import copy
-    from chain.strategy import HorizonStrategy
+    from propvent.chain.strategy import HorizonStrategy
     clf = Classifier(str(small_model))
     h = copy.deepcopy(HorizonStrategy(clf, 0.5, 0.05, 3.0))
     assert h.clf is clf

@@ -5,7 +5,7 @@ import time
 import pytest
 
 from conftest import run_propvent
-from core import net
+from propvent.core import net
 
 BAD = [
     ("sim", "--rate", "0"), ("sim", "--rate", "-100"), ("sim", "--batch", "0"), ("sim", "--duration", "-5"),
@@ -108,7 +108,7 @@ def test_a_missing_configs_folder_is_an_error():
 
 
 def test_a_partial_config_override_is_merged_key_by_key(tmp_path, monkeypatch):
-    from core import config
+    from propvent.core import config
     (tmp_path / "runtime.toml").write_text("[demo]\nduration = 7.0\n")
     r = run_propvent("--configs", str(tmp_path), "demo", "--help")
     assert "(default: 7.0)" in r.stdout and "Traceback" not in r.stderr
@@ -141,7 +141,7 @@ def test_default_outputs_are_run_folders_and_make_reports_names_its_own(tmp_path
     import re
     from conftest import ROOT
     from propvent.cli import build_parser
-    from training.tune import default_model_target
+    from propvent.training.tune import default_model_target
     sub = next(a for a in build_parser()._actions if a.dest == "cmd")
     for name in WRITERS:
         out = next(a for a in sub.choices[name]._actions if a.dest == "out")
@@ -164,7 +164,7 @@ def test_an_overloaded_run_says_it_was_not_real_time():
     """The demo's summary from the figures of a loaded run (issue 21: latency p50 0.85 s, 38 fail-safes)
     and of a good one (reports/demo_summary.txt), through the demo's own formatter."""
     from propvent.demo import _summary_text
-    from core import realtime
+    from propvent.core import realtime
     mon = {"counts": {"samples": 60000, "lost": 0, "gaps": 0}, "bad": 0, "accuracy_vs_truth": 0.8, "samples_with_truth": 1,
            "switches": 3, "ineffective_switches": 0, "latency_us": {"p50": 850000, "p99": 4.5e6},
            "compute_us_per_sample": 100.0, "classifier_backend": "compiled"}
@@ -181,7 +181,7 @@ def test_an_overloaded_run_says_it_was_not_real_time():
 
 
 def test_the_markdown_table_helper():
-    from core.markdown import table
+    from propvent.core.markdown import table
     assert table(["a", "b"], [[1, "x|y"]], "lr") == "| a | b |\n|---|---:|\n| 1 | x\\|y |"
 
 def test_credentials_layout(tmp_path):

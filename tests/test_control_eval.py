@@ -1,12 +1,12 @@
-"""training.closed_loop, control_report, control_eval: metric definitions on hand-made series, a
+"""propvent.training.closed_loop, control_report, control_eval: metric definitions on hand-made series, a
 short closed loop with a small real model trained here, and the CLI writing both report files."""
 import json
 
 import numpy as np
 import pytest
 
-from core import series
-from training import closed_loop as cl, control_report as report
+from propvent.core import series
+from propvent.training import closed_loop as cl, control_report as report
 
 RATE = 10.0  # hand-made series: 10 samples per second, so one sample = 0.1 s
 
@@ -17,7 +17,7 @@ MODE = np.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 1, 1, 0, 0, 0, 1, 1, 0, 0, 0])
 # adverse episodes (3,8) with full, (10,12) without, (15,17) with full (sample 15)
 
 
-def test_runs_and_episodes():  # the shared definitions in core.series, as control_eval uses them
+def test_runs_and_episodes():  # the shared definitions in propvent.core.series, as control_eval uses them
     s, e = series.runs([0, 1, 1, 0, 1])
     assert s.tolist() == [1, 4] and e.tolist() == [3, 5]
     assert series.full_events(LEVEL) == [(4, 6), (14, 16), (18, 19)]
@@ -107,7 +107,7 @@ def test_aggregate_and_targets():
 
 @pytest.fixture(scope="module")
 def closed_loop(small_model):
-    from core import conditions, config
+    from propvent.core import conditions, config
     conds = conditions.parse("12,7")
     models = cl.Models(states=str(small_model))
     out = {}
@@ -144,7 +144,7 @@ def test_oracle_misses_nothing_and_switches_at_block_boundaries(closed_loop):
 
 def test_predict_runs_the_classifier(closed_loop):
     r3, r13 = closed_loop["predict"]
-    from chain.pipeline import PipelineSettings
+    from propvent.chain.pipeline import PipelineSettings
     ps = r3["series"]["pred_state"]
     assert set(np.unique(ps)) <= {1, 2, 3, 4}                   # classified from the first sample (issue 19)
     warm = int(PipelineSettings.from_config().warmup_seconds * 1000)
@@ -170,8 +170,8 @@ def test_cli_writes_reports(small_model, tmp_path):
 def test_cli_compares_adverse_modes(tmp_path):
     """--adverse-modes runs the same strategies with each adverse controller and tables them side by side."""
     from conftest import run_propvent
-    from core import config
-    from plant_sim.control import ADVERSE_MODES
+    from propvent.core import config
+    from propvent.plant_sim.control import ADVERSE_MODES
     a0 = config.plant_params()["control"]["adverse"]
     (other,) = [a for a in ADVERSE_MODES if a != a0]
     out = tmp_path / "reports"

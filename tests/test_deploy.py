@@ -1,13 +1,13 @@
 """Deploying by hand (issue 21 items 1, 2): `propvent router`, `propvent watch`, connecting processes
 that say what they wait for and give up with a clear error, a ready zenohd config. Real processes,
-real Zenoh on loopback with free ports, credentials from the demo's own generator (core.net)."""
+real Zenoh on loopback with free ports, credentials from the demo's own generator (propvent.core.net)."""
 import json
 import subprocess
 
 import zenoh
 
 from conftest import ROOT, propvent_cmd, run_propvent
-from core import net
+from propvent.core import net
 
 
 def _no_traceback(r):
@@ -112,7 +112,7 @@ def test_watch_tells_a_fail_safe_from_a_commanded_change():
 
     import numpy as np
 
-    from core import wire
+    from propvent.core import wire
     from propvent.watch import Watch
     out = io.StringIO()
     w = Watch("normal", 1.0, out)

@@ -1,7 +1,7 @@
 """Episode-level scores (training/episodes.py) on hand-made row sequences (0.1 s apart)."""
 import numpy as np
 
-from training import episodes as ep
+from propvent.training import episodes as ep
 
 #            0  1  2  3  4  5  6  7  8  9 10 11 12 13 14 15 16 17 18 19
 Y = np.array([1, 1, 2, 2, 3, 3, 4, 4, 1, 1, 4, 4, 1, 1, 2, 3, 3, 1, 1, 1])

@@ -1,4 +1,4 @@
-"""training.evaluate: the episode bootstrap on hand-made series, and both CLI modes end to end on a tiny
+"""propvent.training.evaluate: the episode bootstrap on hand-made series, and both CLI modes end to end on a tiny
 real dataset (5 conditions x 20 s, both seas) with a tiny real XGBoost model and a hand-written
 tuning file in the format of reports/tuning.json."""
 import json
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import run_propvent
-from training import evaluate as ev
+from propvent.training import evaluate as ev
 
 CONDS = "1,7,12,24,28"  # regular categories 3, 2, 1, 2, 1: verification 1, 24, 28; training 7, 12
 TINY = {"max_depth": 3, "min_child_weight": 1.0, "n_estimators": 10, "alpha": 0.0, "lambda": 1.0,
@@ -61,8 +61,8 @@ def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("evaldata")
     for sea in ("regular", "irregular"):
         run_propvent("dataset", "--conditions", CONDS, "--duration", "20", "--out", str(root / sea), "--sea", sea)
-    from chain.pipeline import PipelineSettings
-    from training import data, model
+    from propvent.chain.pipeline import PipelineSettings
+    from propvent.training import data, model
     cfg = data.training_config()
     rows, info = data.load_rows(("regular", "irregular"), cfg=cfg, data_root=str(root))
     verif = data.verification_conditions(info["categories"]["regular"], cfg)
@@ -173,7 +173,7 @@ def test_table5_of_other_models(tiny, tmp_path):
 
 def test_tradeoff_markdown_and_figure_mark_the_operating_point(tmp_path):
     """training/tradeoff.py renders a curve of broad.tradeoff_curve points with the operating point marked."""
-    from training import broad, tradeoff
+    from propvent.training import broad, tradeoff
     t = np.arange(400) * 0.1
     y = np.ones(400, int)
     y[50:60] = y[250:260] = 3

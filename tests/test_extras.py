@@ -18,8 +18,8 @@ class Block(importlib.abc.MetaPathFinder):
 sys.meta_path.insert(0, Block())
 import logging
 logging.basicConfig(level=logging.INFO, format="%(message)s")
-import monitor.live, chain.pipeline, training.control_eval, training.study, training.tune, propvent.cli  # noqa
-from chain.classifier import Classifier, onnx_available
+import propvent.monitor.live, propvent.chain.pipeline, propvent.training.control_eval, propvent.training.study, propvent.training.tune, propvent.cli  # noqa
+from propvent.chain.classifier import Classifier, onnx_available
 assert not onnx_available()
 clf = Classifier("default", backend="auto")
 print("BACKEND", clf.backend)
@@ -37,14 +37,14 @@ def test_core_runs_without_the_optional_extras(tmp_path):
 
 
 def test_report_figures_name_the_extra_when_matplotlib_is_missing(monkeypatch):
-    from training import evaluate
+    from propvent.training import evaluate
     monkeypatch.setitem(sys.modules, "matplotlib", None)      # import matplotlib -> ModuleNotFoundError
     with pytest.raises(SystemExit, match=r"pip install -e '\.\[reports\]'"):
         evaluate._plt()
 
 
 def test_studies_name_their_objective():
-    from training import study
+    from propvent.training import study
     s = study.open_study("t-seed0", storage=":memory:")
     assert s.metric_names == ["validation error"]
     assert study.open_study("t-seed1", storage=":memory:", fitness="balanced").metric_names == \

@@ -7,7 +7,7 @@ import subprocess
 import time
 
 from conftest import ROOT, propvent_cmd
-from core import net
+from propvent.core import net
 
 
 def test_two_monitors_split_a_fleet(small_model, endpoint):

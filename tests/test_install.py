@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from core import net
+from propvent.core import net
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -48,7 +48,7 @@ def installed(tmp_path_factory):
 
 def test_the_wheel_holds_configs_and_model_and_not_the_checkout(installed):
     py, _, empty, env = installed
-    r = subprocess.run([str(py), "-c", "import core.config as c, propvent, json; "
+    r = subprocess.run([str(py), "-c", "import propvent.core.config as c, propvent, json; "
                         "print(json.dumps([propvent.__file__, str(c.packaged_configs_dir()), str(c.models_dir())]))"],
                        cwd=empty, env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr

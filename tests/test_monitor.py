@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, propvent_cmd, run_propvent
-from monitor.live import BAD, Monitor
-from chain.pipeline import FeaturePipeline, PipelineSettings
-from monitor.recording_read import recording_files, summarize_files
-from plant_sim.dataset import simulate
-from core import conditions, config, net, wire
-from core.constants import WARMING
-from chain.model_file import load_model
-from training.model import predict_state
+from propvent.monitor.live import BAD, Monitor
+from propvent.chain.pipeline import FeaturePipeline, PipelineSettings
+from propvent.monitor.recording_read import recording_files, summarize_files
+from propvent.plant_sim.dataset import simulate
+from propvent.core import conditions, config, net, wire
+from propvent.core.constants import WARMING
+from propvent.chain.model_file import load_model
+from propvent.training.model import predict_state
 
 SID = 4242
 RERUN = Path(sys.executable).parent / "rerun"
@@ -140,7 +140,7 @@ def test_history_is_a_ring(small_model, tmp_path, monkeypatch):
 def test_ring_write_wraps():
     """A message's states go into the history ring by slices, wrapping at its end."""
     import array
-    from monitor.live import ring_write
+    from propvent.monitor.live import ring_write
     ring = array.array("b", bytes(7))
     ring_write(ring, 5, bytes([1, 2, 3, 4]))
     assert ring.tolist() == [3, 4, 0, 0, 0, 1, 2]
@@ -357,8 +357,8 @@ def test_motion_model_uses_and_needs_the_mru_channel(tmp_path):
     """Issue 9: a model of the motion feature set records its input; the monitor builds that pipeline,
     gives the same states live (singles and batches) as the replay, and refuses a stream without the
     MRU channel (counted, nothing accepted, no command)."""
-    from chain.pipeline import PipelineSettings
-    from training import model as tmodel
+    from propvent.chain.pipeline import PipelineSettings
+    from propvent.training import model as tmodel
     st = PipelineSettings.from_config(variant="motion")
     r = simulate(config.plant_params(), conditions.parse("12"), 12.0, seed=4)[0]
     i_abc = np.column_stack([r["i_a"], r["i_b"], r["i_c"]])
@@ -387,7 +387,7 @@ def test_motion_model_uses_and_needs_the_mru_channel(tmp_path):
 
 
 def tmodel_cfg():
-    from training import data
+    from propvent.training import data
     return data.training_config()
 
 
@@ -396,8 +396,8 @@ def test_thrusters_gathered_into_one_block_decide_as_each_alone(small_model):
     one block of one shared bank (`handle_items`). That gives the same states, commands and counts as
     each thruster's own monitor taking its messages one by one: random batch lengths, mode changes,
     a thruster's two messages in one wake-up, a stream that ends and a new one."""
-    from monitor.live import handle_items
-    from chain.pipeline import PipelineBank, PipelineSettings
+    from propvent.monitor.live import handle_items
+    from propvent.chain.pipeline import PipelineBank, PipelineSettings
     runs = simulate(config.plant_params(), conditions.parse("12,7,28"), 6.0, seed=4)
     K = len(runs)
     rng = np.random.default_rng(3)
@@ -459,7 +459,7 @@ def test_thrusters_gathered_into_one_block_decide_as_each_alone(small_model):
 def test_a_plant_fail_safe_is_an_event_in_the_recording(small_model, tmp_path):
     """The plant obeys, then falls back to normal while the monitor still wants adverse (what a lost
     heartbeat does): the recording holds a 'plant fail-safe' event (issue 21 item 3)."""
-    from monitor.recording import Recorder
+    from propvent.monitor.recording import Recorder
     r = simulate(config.plant_params(), conditions.parse("12"), 10.0, seed=4)[0]
     x = np.column_stack([r["i_a"], r["i_b"], r["i_c"], r["speed_rpm"]])
     mon = Monitor(small_model, "predict", publish_cmd=lambda b: None)
@@ -557,7 +557,7 @@ def test_a_new_stream_needs_silence_and_a_restart_of_the_drives_token(small_mode
 
 
 def test_flood_budget_serves_the_live_stream():
-    from monitor.stream_guard import FloodBudget, peek_sid
+    from propvent.monitor.stream_guard import FloodBudget, peek_sid
     x = np.zeros((1, 4))
     for sid in (1, 127, 128, 255, 256, 65535, 65536, 2 ** 32, wire.MAX_ID):
         assert peek_sid(wire.encode_motor(sid, 5, 0, 1, 0.0, "normal", x)) == sid
@@ -609,7 +609,7 @@ def test_a_hung_zenoh_teardown_ends_the_monitor_after_its_results(tmp_path):
     never returns stands in for the hang, in a child process (the guard ends its process)."""
     code = ("import time, logging\n"
             "from core import net\n"
-            "from monitor.live import close_bounded\n"
+            "from propvent.monitor.live import close_bounded\n"
             "logging.basicConfig()\n"
             "class Stuck:\n"
             "    def undeclare(self):\n"
@@ -628,9 +628,9 @@ def test_poll_inbox_serves_the_live_stream_through_a_flood():
     """receive = "poll" (issue 20 item 3 on the loaded host): Zenoh's own ring queues, no Python callback
     per message; a flood of a foreign stream id on the real key costs the loop a peek each and is
     budgeted, the live stream's messages all come through in order, truth messages too."""
-    from core import net
-    from monitor.inbox import ChannelInbox
-    from monitor.stream_guard import FloodBudget, peek_sid as peek
+    from propvent.core import net
+    from propvent.monitor.inbox import ChannelInbox
+    from propvent.monitor.stream_guard import FloodBudget, peek_sid as peek
     key, tkey = "propvent/fantasy/pod1/motor", "propvent/fantasy/pod1/truth"
     x = np.zeros((10, 4))
     session = net.open_session()

@@ -8,10 +8,10 @@ import numpy as np
 import optuna
 import pytest
 
-from training import study as store
-from training.optimizers import NAMES, POPULATION, load_settings, make_optimizer
-from training.search import minimize
-from training.search_space import Space
+from propvent.training import study as store
+from propvent.training.optimizers import NAMES, POPULATION, load_settings, make_optimizer
+from propvent.training.search import minimize
+from propvent.training.search_space import Space
 
 SPACE = Space.from_config()                      # the 8-d XGBoost space of configs/tuning.toml
 SMALL = Space({                                  # 2 ints + 2 floats, one of each on a log scale
@@ -201,7 +201,7 @@ def _tuning_file(tmp_path, runs, validation_rows=10000):
 
 
 def test_shipped_configuration_one_se_cheapest(tmp_path):
-    from training.tune import best_from_tuning
+    from propvent.training.tune import best_from_tuning
     # e = 0.05, n = 10000 -> SE = sqrt(0.05 * 0.95 / 10000) = 0.00218
     p = _tuning_file(tmp_path, [("ga", 0, 0.0500, 300, 10), ("pso", 1, 0.0520, 100, 4),
                                 ("poa", 2, 0.0515, 50, 10), ("tpe", 3, 0.0530, 20, 2)])
@@ -216,7 +216,7 @@ def test_shipped_configuration_one_se_cheapest(tmp_path):
 
 
 def test_shipped_configuration_needs_validation_rows(tmp_path):
-    from training.tune import best_from_tuning
+    from propvent.training.tune import best_from_tuning
     p = _tuning_file(tmp_path, [("ga", 0, 0.05, 300, 10)], validation_rows=None)
     with pytest.raises(ValueError, match="validation_rows"):
         best_from_tuning(p, "one_se_cheapest")

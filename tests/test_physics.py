@@ -5,11 +5,11 @@ inflow, and the loading dependence of ventilation inception (issue 8)."""
 import numpy as np
 import pytest
 
-from plant_sim import motion_check, physics as ph
-from plant_sim.dataset import simulate
-from plant_sim.plant import Condition, Plant
-from plant_sim.sea import SeaResponse, WaveComponents, panel_table
-from core import conditions, config
+from propvent.plant_sim import motion_check, physics as ph
+from propvent.plant_sim.dataset import simulate
+from propvent.plant_sim.plant import Condition, Plant
+from propvent.plant_sim.sea import SeaResponse, WaveComponents, panel_table
+from propvent.core import conditions, config
 
 P = config.plant_params()
 G = 9.81
@@ -36,7 +36,7 @@ def jensen_closed_form(T):
 
 
 def relative_motion(T, phase=True, hydro="jensen", hull="hull"):
-    """|zeta(x_p) - (heave + x_p pitch)| per unit wave amplitude from plant_sim.sea."""
+    """|zeta(x_p) - (heave + x_p pitch)| per unit wave amplitude from propvent.plant_sim.sea."""
     return motion_check.relative_motion(T, P, phase, hydro, hull)
 
 
@@ -202,4 +202,4 @@ def test_panel_hydrodynamics_path_runs_from_the_committed_table():
     out = Plant(p, conditions.parse("7"), "regular", seed=0).step(12000)
     assert np.isfinite(out["h_over_R"]).all() and out["h_over_R"].min() < 1.0
     tab = panel_table("hull")
-    assert tab["command"].startswith("python -m plant_sim.hydro") and tab["orbital_ratio"] is not None
+    assert tab["command"].startswith("python -m propvent.plant_sim.hydro") and tab["orbital_ratio"] is not None

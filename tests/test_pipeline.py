@@ -9,11 +9,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from chain import pipeline as pl, stages
-from chain.pipeline import (FeaturePipeline, PipelineBank, PipelineSettings, RollingRMS, Stage, SteadyKalman,
+from propvent.chain import pipeline as pl, stages
+from propvent.chain.pipeline import (FeaturePipeline, PipelineBank, PipelineSettings, RollingRMS, Stage, SteadyKalman,
                               build_stages)
-from plant_sim.dataset import simulate
-from core import conditions, config
+from propvent.plant_sim.dataset import simulate
+from propvent.core import conditions, config
 
 K_STREAMS = 10          # >= pipeline.VECTOR_ROWS, so blocks take both the float and the numpy route
 
@@ -26,7 +26,7 @@ def variant_settings(variant):
     model's: training/broad.py), so its stage computes something to compare."""
     st = PipelineSettings.from_config(variant=variant)
     if st.forecast:
-        from chain.features import forecast_inputs
+        from propvent.chain.features import forecast_inputs
         rng = np.random.default_rng(9)
         n_in, n_h = len(forecast_inputs(st.forecast)), len(st.forecast["horizons"])
         st = dataclasses.replace(st, forecaster={"weights": (rng.normal(size=(n_h, n_in)) * 1e-3).tolist(),

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from conftest import run_propvent
-from plant_sim import physics as ph
-from plant_sim.dataset import SIGNAL_COLUMNS, TRUTH_COLUMNS, read_condition, simulate
-from plant_sim.plant import Condition, Plant
-from plant_sim.truth import category
-from core import conditions, config
+from propvent.plant_sim import physics as ph
+from propvent.plant_sim.dataset import SIGNAL_COLUMNS, TRUTH_COLUMNS, read_condition, simulate
+from propvent.plant_sim.plant import Condition, Plant
+from propvent.plant_sim.truth import category
+from propvent.core import conditions, config
 
 P = config.plant_params()
 
@@ -121,7 +121,7 @@ def test_missing_dataset_file_names_the_fix(tmp_path):
 
 
 def test_parallel_generation_gives_the_same_samples():
-    from plant_sim.dataset import simulate_parallel
+    from propvent.plant_sim.dataset import simulate_parallel
     conds = conditions.parse("3,13,20")
     one = simulate(P, conds, 6.0, seed=9)
     two = simulate_parallel(P, conds, 6.0, seed=9, jobs=2)
@@ -172,7 +172,7 @@ def test_compiled_plant_gives_the_numpy_samples(adverse):
 
 
 def test_numpy_plant_runs_without_numba(monkeypatch):
-    from plant_sim import compiled
+    from propvent.plant_sim import compiled
     monkeypatch.setattr(compiled, "numba", None)
     P = config.plant_params()
     assert Plant(P, conditions.parse("12"), "regular", seed=0).backend == "numpy"     # auto falls back

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from conftest import run_propvent
-from chain import drive, model_file
-from core import config, net
-from chain.pipeline_settings import SETTING_RULES, PipelineSettings, differences
+from propvent.chain import drive, model_file
+from propvent.core import config, net
+from propvent.chain.pipeline_settings import SETTING_RULES, PipelineSettings, differences
 
 SHIPPED = ("default", "motion", "horizon", "horizon-motion")
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from conftest import ROOT, propvent_cmd
-from core import net, wire
+from propvent.core import net, wire
 
 KEY = lambda t, thruster="pod1": wire.key("propvent", "fantasy", thruster, t)   # noqa: E731
 

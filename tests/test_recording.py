@@ -1,4 +1,4 @@
-"""monitor.recording (batched Rerun logging), monitor.recording_read (reading .rrd files back), monitor.review (`propvent review`)."""
+"""propvent.monitor.recording (batched Rerun logging), propvent.monitor.recording_read (reading .rrd files back), propvent.monitor.review (`propvent review`)."""
 from __future__ import annotations
 
 import subprocess
@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from monitor.recording import Recorder
-from monitor.recording_read import format_summary, summarize
+from propvent.monitor.recording import Recorder
+from propvent.monitor.recording_read import format_summary, summarize
 from propvent.cli import main as propvent_main
 
 RERUN_CLI = Path(sys.executable).parent / "rerun"
@@ -175,7 +175,7 @@ def test_review_is_a_cli_subcommand(recording, capsys):
 def test_segments_each_verify_and_review_shows_them_all(tmp_path, capsys):
     """A killed writer loses only its last segment: every finished one is a complete .rrd."""
     import time as _time
-    from monitor.recording_read import recording_files
+    from propvent.monitor.recording_read import recording_files
     rec = Recorder(tmp_path / "seg.rrd", flush_every=10, segment_s=0.2)
     for i in range(6):
         rec.log_rows(np.arange(i * 10, i * 10 + 10), np.arange(10) * 1e-3, {"signals/i_a": np.ones(10)})
@@ -190,7 +190,7 @@ def test_segments_each_verify_and_review_shows_them_all(tmp_path, capsys):
     out = capsys.readouterr().out
     assert f"({len(files)} segments)" in out and f"{len(files)} of {len(files)} segments read" in out
     # the layout beside the segments, a blueprint file the viewer opens after them (review passes it last)
-    from monitor.recording_read import layout_file
+    from propvent.monitor.recording_read import layout_file
     assert layout_file(files[0]) == [tmp_path / "seg" / "blueprint.rbl"]
     assert (tmp_path / "seg" / "blueprint.rbl").read_bytes()[:3] == b"RRF"
 
@@ -202,7 +202,7 @@ def test_review_web_serves_the_segments_and_their_layout(tmp_path):
     import signal
     import time as _time
     from conftest import ROOT, propvent_cmd
-    from core import net
+    from propvent.core import net
     rec = Recorder(tmp_path / "web.rrd", flush_every=10, segment_s=5.0)
     rec.log_rows(np.arange(10), np.arange(10) * 1e-3, {"signals/i_a": np.ones(10)})
     rec.close()

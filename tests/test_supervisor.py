@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from conftest import ROOT, propvent_cmd
-from core import net, wire
+from propvent.core import net, wire
 
 
 def _children(pid):

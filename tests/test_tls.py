@@ -9,7 +9,7 @@ import subprocess
 import pytest
 import zenoh
 
-from core import net
+from propvent.core import net
 from tests.conftest import run_propvent
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make test certificates")

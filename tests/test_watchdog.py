@@ -1,7 +1,7 @@
 """plant_sim/watchdog.py: the drive's view of its monitor incarnations, as pure state (the real processes
 are in tests/test_publisher.py). Times are made-up ns on one clock."""
-from core.wire import token_sid
-from plant_sim.watchdog import MonitorWatch
+from propvent.core.wire import token_sid
+from propvent.plant_sim.watchdog import MonitorWatch
 
 MS = 1_000_000
 TOK = "propvent/fantasy/pod1/alive/monitor/"

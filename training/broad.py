@@ -12,11 +12,11 @@ The 32 Table 1 conditions stay the paper's tables (training/evaluate.py); they a
 Rows start at the pipeline's warm-up (PipelineSettings.warmup_seconds), as the monitor decides; the
 warm-up itself is scored as "no decision" (training/episodes.py, `operational`).
 
-  python -m training.broad data  --root data/broad [--jobs 2]   # simulate the three draws (Parquet)
-  python -m training.broad train --root data/broad --models DIR  # states model + P(full within tau) trigger
-  python -m training.broad report --root data/broad --out DIR    # held-out scores, trade-off curve
-  python -m training.broad learning --root data/broad --out DIR  # the trigger refitted on 25/50/100 % of train
-  python -m training.broad conditions --splits test               # a split's sea states as a --conditions spec
+  python -m propvent.training.broad data  --root data/broad [--jobs 2]   # simulate the three draws (Parquet)
+  python -m propvent.training.broad train --root data/broad --models DIR  # states model + P(full within tau) trigger
+  python -m propvent.training.broad report --root data/broad --out DIR    # held-out scores, trade-off curve
+  python -m propvent.training.broad learning --root data/broad --out DIR  # the trigger refitted on 25/50/100 % of train
+  python -m propvent.training.broad conditions --splits test               # a split's sea states as a --conditions spec
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core import config
-from core.conditions import Condition
+from ..core import config
+from ..core.conditions import Condition
 
 SPLITS = ("train", "validation", "test")
 
@@ -53,9 +53,9 @@ def draw_sea_states(split: str, cfg: dict | None = None) -> list[Condition]:
 
 
 def generate(root: Path, jobs: int = 2, splits=SPLITS, cfg: dict | None = None) -> dict:
-    """Simulate every split's sea states in both seas (plant_sim.dataset.write_dataset), with the
+    """Simulate every split's sea states in both seas (propvent.plant_sim.dataset.write_dataset), with the
     dataset's switching schedule (both drive modes); returns {split: {sea: manifest}}."""
-    from plant_sim.dataset import write_dataset
+    from ..plant_sim.dataset import write_dataset
     cfg = cfg or broad_config()
     params = config.plant_params()
     out = {}
@@ -70,8 +70,8 @@ def generate(root: Path, jobs: int = 2, splits=SPLITS, cfg: dict | None = None) 
 
 def load_split(root: Path, split: str, settings):
     """Rows of one split (both seas), from the pipeline's warm-up on, at the training row rate;
-    cached next to the data (training.data.load_rows)."""
-    from training import data
+    cached next to the data (propvent.training.data.load_rows)."""
+    from . import data
     tcfg = data.training_config()
     tcfg = {**tcfg, "data": {**tcfg["data"], "root": str(root / split)},
             "rows": {**tcfg["rows"], "warmup": settings.warmup_seconds}}
@@ -85,10 +85,10 @@ def forecast_design(root: Path, split: str, settings, row_rate: float = 5.0):
     """The forecaster's inputs (chain/features.py forecast_inputs) at rows from the warm-up on, and the
     true h/R at each horizon ahead of them (rows whose horizon runs past the stream's end are dropped);
     plus the true h/R now (persistence). Replayed through the one pipeline, stream by stream."""
-    from chain.features import forecast_inputs
-    from chain.pipeline import FeaturePipeline
-    from plant_sim.dataset import read_condition
-    from training.data import dataset_manifest, stream_mru
+    from ..chain.features import forecast_inputs
+    from ..chain.pipeline import FeaturePipeline
+    from ..plant_sim.dataset import read_condition
+    from .data import dataset_manifest, stream_mru
     fc, rate = settings.forecast, settings.sample_rate
     names = forecast_inputs(fc)
     step = max(1, int(round(rate / row_rate)))
@@ -163,7 +163,7 @@ def warned_under_budget(y, p, t, group, budget: float, candidates) -> dict:
     """Of the thresholds whose warnings (p >= thr) raise at most `budget` false alarms per minute of
     clean water on these rows, the one warning most full events >= 0.5 s ahead (ties: the higher
     threshold); with its scores. None meets the budget: the highest candidate, marked."""
-    from training import episodes
+    from . import episodes
     best = None
     for thr in sorted(candidates):
         s = episodes.score(y, y, p >= thr, t, group)
@@ -196,13 +196,13 @@ def tradeoff_point(s: dict) -> dict:
 
 def tradeoff_curve(y, p, t, group, thresholds) -> list[dict]:
     """The trigger's warning (p >= threshold) scored at each threshold: `tradeoff_point`s."""
-    from training import episodes
+    from . import episodes
     return [{"threshold": float(thr), **tradeoff_point(episodes.score(y, y, p >= thr, t, group))} for thr in thresholds]
 
 
 def trigger_fit(rows_tr, tau: float, cfg, hyper, nthread):
     """The two-class model P(full ventilation within tau), fitted on these (train) rows."""
-    from training import model
+    from . import model
     lab = np.where(rows_tr.full_within(float(tau)), 2, 1)
     return model.fit(rows_tr.X, lab, hyper, cfg, seed=0, nthread=nthread, weights="none", n_classes=2)
 
@@ -211,7 +211,7 @@ def states_choice(rows_tr, rows_va, cfg, hyper_candidates, weightings, nthread):
     """The states model's hyperparameters and class weighting, chosen on validation: the highest mean
     recall of states 2-4 among candidates whose state-1 recall is at least `min_recall_1` (a false
     state 2/3 in clean water is what costs a switch); none: the highest state-1 recall."""
-    from training import metrics, model
+    from . import metrics, model
     op = operating_config()
     tried = []
     for hi, hyper in enumerate(hyper_candidates):
@@ -231,7 +231,7 @@ def trigger_choice(rows_tr, rows_va, cfg, hyper, nthread):
     """P(full ventilation within tau): one two-class model per candidate tau; tau and threshold chosen
     on validation for the operating point (configs/strategy.toml [operating_point]): the most full
     events warned >= 0.5 s ahead at <= `false_alarms_per_min` false alarms per minute of clean water."""
-    from training import model
+    from . import model
     op = operating_config()
     cands = threshold_candidates(op)
     out = []
@@ -251,9 +251,9 @@ def train(root: Path, variant: str, names: dict, nthread: int = 2) -> dict:
     """Fit the states model and the trigger of one feature set on the train split, choose on the
     validation split, save both with manifests (models/<name>)."""
     import xgboost as xgb
-    from core.constants import STATE_NAMES
-    from chain.pipeline import PipelineSettings
-    from training import data, model
+    from ..core.constants import STATE_NAMES
+    from ..chain.pipeline import PipelineSettings
+    from . import data, model
     settings = PipelineSettings.from_config(variant=variant)
     cfg = data.training_config()
     bcfg = broad_config()
@@ -298,8 +298,8 @@ def learning_curve(root: Path, variant: str, fractions=(0.25, 0.5, 1.0)) -> list
     """The shipped trigger's configuration (its tau, hyperparameters, the operating point's budget)
     refitted on the first fraction of the train split's sea states, judged on the validation split:
     does more data help? (Choices stay as shipped; this only measures.)"""
-    from chain.model_file import load_model, settings_for, shipped_name
-    from training import data, model
+    from ..chain.model_file import load_model, settings_for, shipped_name
+    from . import data, model
     _, sman, _ = load_model(shipped_name("states", variant))
     _, tman, _ = load_model(shipped_name("horizon", variant))
     settings = settings_for(sman)
@@ -334,8 +334,8 @@ def calm_groups(rows) -> set:
 def report(root: Path, out: Path, variants=("forecast", "motion_forecast")) -> dict:
     """Scores of the shipped broad models on the test split (never used for a choice): out/broad.json
     and out/broad.md."""
-    from chain.model_file import load_model, settings_for, shipped_name
-    from training import episodes, metrics, model
+    from ..chain.model_file import load_model, settings_for, shipped_name
+    from . import episodes, metrics, model
     res = {}
     for v in variants:
         sb, sman, _ = load_model(shipped_name("states", v))
@@ -373,7 +373,7 @@ def report(root: Path, out: Path, variants=("forecast", "motion_forecast")) -> d
 
 def judged(r: dict, sman: dict, mru: bool) -> list[dict]:
     """Issue 19's targets (configs/targets.toml, training/targets.py) beside this feature set's test scores."""
-    from training import targets
+    from . import targets
     T = targets.load()
     fa = ((r.get("calm") or {}).get("trigger") or {}).get("false_alarms_per_min")
     out = [{"quantity": "calm seas, open loop: false alarms / min (trigger)", "ours": _f(fa),
@@ -397,7 +397,7 @@ def _f(x, fmt="{:.2f}"):
 
 def render(res: dict) -> str:
     """The report as markdown: one section per feature set."""
-    lines = ["# Broad-distribution models on held-out sea states (`python -m training.broad report`)", "",
+    lines = ["# Broad-distribution models on held-out sea states (`python -m propvent.training.broad report`)", "",
              "Test split of configs/training.toml [broad] (its own draw and seed, never used for a choice); rows",
              "from the pipeline's warm-up at 10 Hz; a warning is P(full within tau) >= threshold (trigger) or",
              "predicted state 2/3 (predict rule). Calm: sea states whose truth never ventilates.", ""]
@@ -437,7 +437,7 @@ def render(res: dict) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m training.broad", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m propvent.training.broad", description=__doc__.split("\n\n")[0])
     ap.add_argument("step", choices=("data", "train", "report", "learning", "conditions"))
     ap.add_argument("--root", type=Path, default=Path("data/broad"), help="dataset folder (default: data/broad)")
     ap.add_argument("--jobs", type=int, default=2, help="processes for the simulation")
@@ -461,7 +461,7 @@ def main(argv=None) -> int:
         print(f"simulated in {time.perf_counter() - t0:.0f} s -> {a.root}")
         return 0
     if a.step == "train":
-        from chain.model_file import shipped_name
+        from ..chain.model_file import shipped_name
         for variant in a.variants.split(","):
             train(a.root, variant, {k: a.models / f"{shipped_name(kind, variant)}.ubj"
                                     for k, kind in (("states", "states"), ("trigger", "horizon"))}, nthread=a.jobs)

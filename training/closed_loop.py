@@ -4,16 +4,16 @@ switch less often in vain than switching on any ventilation?
 
 Loop (`run_closed_loop`): one batch `Plant` steps all n conditions together in blocks of `block`
 samples (default 10 = 10 ms at 1 kHz). After each block the monitor's own loop runs on it,
-`chain.detector.step_block` over one `chain.detector.Detector` per condition (their filters rows
+`propvent.chain.detector.step_block` over one `propvent.chain.detector.Detector` per condition (their filters rows
 of one `PipelineBank`, one batched classifier call on the (n block, n_features) feature rows, then
-each condition's strategy of `chain.strategy.make_strategy` sample by sample; nothing is
+each condition's strategy of `propvent.chain.strategy.make_strategy` sample by sample; nothing is
 re-implemented here). The mode a strategy holds at the end of a block
 is applied with `plant.set_mode(mode, which=c)` at the next block boundary, so a decision reaches
 the plant 1-10 samples (at most 10 ms at the defaults) after the sample that caused it, like a
 command over the wire.
 
 Warm-up (issue 19): runs count from the first sample of each stream, as the live monitor meets it. The
-strategy objects exist from t = 0 and each is wrapped in `chain.strategy.WarmingUp` by the same
+strategy objects exist from t = 0 and each is wrapped in `propvent.chain.strategy.WarmingUp` by the same
 Detector as in the live monitor: no decision (normal mode) until the pipeline's features are valid
 (PipelineSettings.warmup_seconds). `--warmup S` (default 0) still lets a run skip its first S s, both
 from acting and from counting, for comparison with earlier reports (which used 5 s).
@@ -25,7 +25,7 @@ Inputs per strategy:
   mode changes how ventilation looks in current and speed);
 - observer: `ObserverStrategy.update(t, i_rms, omega)` with the pipeline's Kalman-smoothed RMS
   current and shaft speed (features i_rms and omega);
-- oracle: the TRUE look-ahead state `plant_sim.truth.label_states(level)` of its own run. Ventilation
+- oracle: the TRUE look-ahead state `propvent.plant_sim.truth.label_states(level)` of its own run. Ventilation
   depends on the control (the inception submergence and the ventilated thrust depend on the
   propeller's loading, plant_sim/physics.py inception_submergence, ventilated_thrust_ratio, and
   adverse mode changes the shaft speed), so labels borrowed from another run would be another run's
@@ -76,9 +76,9 @@ import time
 
 import numpy as np
 
-from core.constants import KN
-from core.series import full_events, ineffective_switches, late_events, lead_lag, missed_events, switch_onsets
-from core.wire import MRU_FIELDS
+from ..core.constants import KN
+from ..core.series import full_events, ineffective_switches, late_events, lead_lag, missed_events, switch_onsets
+from ..core.wire import MRU_FIELDS
 
 STRATEGIES = ("never", "identify", "observer", "predict", "horizon", "oracle")
 CLASSIFIER_STRATEGIES = ("identify", "predict", "horizon")   # run once per feature set (--variants)
@@ -150,8 +150,8 @@ def true_levels(conditions, sea: str, seed: int, duration: float, rate: float = 
     """Ventilation level (n, N) of a plant-only run (normal mode, 1 s blocks). The same in every
     closed-loop run only if ventilation does not depend on the control, which since issue 8 it may
     (load-dependent inception; see the module docstring, "oracle")."""
-    from plant_sim.plant import Plant
-    from core import config
+    from ..plant_sim.plant import Plant
+    from ..core import config
     plant = Plant(params or config.plant_params(), conditions, sea, seed, rate)
     N = int(round(duration * rate))
     out, done = [], 0
@@ -184,10 +184,10 @@ class Models:
     the 4-state classifier and, if its file exists, the horizon trigger (classifier, threshold)."""
 
     def __init__(self, variant: str | None = None, states=None, trigger=None, settings=None):
-        from chain.model_file import check_trigger, load_model, settings_for, shipped_name
-        from chain.pipeline import PipelineSettings
-        from chain.classifier import Classifier
-        from core import config
+        from ..chain.model_file import check_trigger, load_model, settings_for, shipped_name
+        from ..chain.pipeline import PipelineSettings
+        from ..chain.classifier import Classifier
+        from ..core import config
         if settings is None:
             settings = PipelineSettings.from_config(variant=variant)
         states = states or shipped_name("states", settings.variant)
@@ -239,11 +239,11 @@ def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duratio
 def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rate, block, warmup, params,
                      true_level, strategy_cfg, keep_series, progress) -> tuple[list[dict], np.ndarray]:
     """One closed-loop pass: (results per condition, the level series (n, N) of this run)."""
-    from chain.detector import Detector, features_block, step_block
-    from chain.pipeline import PipelineBank, PipelineSettings
-    from plant_sim.plant import Plant
-    from plant_sim.truth import category, label_states
-    from core import config
+    from ..chain.detector import Detector, features_block, step_block
+    from ..chain.pipeline import PipelineBank, PipelineSettings
+    from ..plant_sim.plant import Plant
+    from ..plant_sim.truth import category, label_states
+    from ..core import config
 
     if strategy_name not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy_name!r}; choose from {', '.join(STRATEGIES)}")

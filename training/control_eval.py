@@ -21,10 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from training.closed_loop import (CLASSIFIER_STRATEGIES, DEFAULT_WARMUP, SEAS, STRATEGIES, Models,
+from .closed_loop import (CLASSIFIER_STRATEGIES, DEFAULT_WARMUP, SEAS, STRATEGIES, Models,
                                   run_closed_loop)
-from training.control_report import adverse_table, render_markdown, summarise, sweep_table, targets
-from training.model import jsonable
+from .control_report import adverse_table, render_markdown, summarise, sweep_table, targets
+from .model import jsonable
 
 
 # --- CLI -----------------------------------------------------------------------------------------
@@ -75,7 +75,7 @@ def evaluate_group(sea, seed, strategies, conditions, duration, variants=("drive
     """All strategies on one (sea, seed); `never` first so the oracle starts from its levels. The
     classifier strategies run once per feature set; `model`/`trigger_model` override the first one's.
     `transition_time` / `adverse` override configs/plant.toml [control] for this run."""
-    from core import config
+    from ..core import config
     params = config.plant_params()
     if transition_time is not None:
         params = {**params, "control": {**params["control"], "transition_time": float(transition_time)}}
@@ -165,8 +165,8 @@ def episode_figures(out: Path, models: "Models", seed: int, rate: float, block: 
                     duration: float = 60.0) -> list[Path]:
     """One closed-loop `predict` run per category of the regular sea (the verification conditions,
     training/data.py), drawn as a time series (training/figures.py episode_timeseries)."""
-    from core import conditions as cond_mod
-    from training import data, figures
+    from ..core import conditions as cond_mod
+    from . import data, figures
     info = data.dataset_manifest(Path(data.training_config()["data"]["root"]) / "regular", "regular")
     cats = {str(c["no"]): c["category"] for c in info["conditions"]}
     verif = data.verification_conditions(cats)
@@ -182,8 +182,8 @@ def episode_figures(out: Path, models: "Models", seed: int, rate: float, block: 
 
 
 def main(args) -> int:
-    from core import config
-    from core.conditions import parse as parse_conditions
+    from ..core import config
+    from ..core.conditions import parse as parse_conditions
     t0 = time.perf_counter()
     strategies = [s.strip() for s in args.strategies.split(",") if s.strip()]
     bad = [s for s in strategies if s not in STRATEGIES]
@@ -200,7 +200,7 @@ def main(args) -> int:
                block=args.block, warmup=args.warmup, progress=not args.quiet, jobs=args.jobs)
     adverse0 = str(config.plant_params()["control"].get("adverse", "power"))
     adverse_modes = list(dict.fromkeys(x.strip() for x in getattr(args, "adverse_modes", "").split(",") if x.strip()))
-    from plant_sim.control import ADVERSE_MODES
+    from ..plant_sim.control import ADVERSE_MODES
     bad = [a for a in adverse_modes if a not in ADVERSE_MODES]
     if bad:
         raise ValueError(f"unknown adverse modes {bad}; choose from {', '.join(ADVERSE_MODES)}")
@@ -219,7 +219,7 @@ def main(args) -> int:
     summary = summarise(results)
     models = {}
     if any(s in CLASSIFIER_STRATEGIES for s in strategies):
-        from chain.model_file import shipped_name
+        from ..chain.model_file import shipped_name
         for k, v in enumerate(variants):
             models[v] = {"states": config.shown(config.model_path(args.model if k == 0 and args.model else
                                                                   shipped_name("states", v))),
@@ -257,7 +257,7 @@ def main(args) -> int:
                + "\n".join(adverse_table(compared)) + "\n")
     (out / "control_eval.md").write_text(md + "\n")
     try:
-        from training import figures
+        from . import figures
         figures.control_eval_comparison(summary, out / "control_eval.png")
         if args.figures and any(s in CLASSIFIER_STRATEGIES for s in strategies):
             episode_figures(out, Models(variants[0], args.model, args.trigger_model), seeds[0], args.rate, args.block,

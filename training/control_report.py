@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from core import markdown
-from training.closed_loop import COUNT_KEYS, MEAN_KEYS, SEAS, _median
+from ..core import markdown
+from .closed_loop import COUNT_KEYS, MEAN_KEYS, SEAS, _median
 
 
 def aggregate(results: list[dict]) -> dict:

@@ -1,7 +1,7 @@
 """Training rows: simulated streams replayed through the monitor's own pipeline, labels from truth.
 
 Rows are pipeline outputs subsampled to `train_rate` after a warm-up; labels are the look-ahead
-states 1..4 of plant_sim.truth. Splits: the paper's (29 training conditions + verification, random
+states 1..4 of propvent.plant_sim.truth. Splits: the paper's (29 training conditions + verification, random
 70/30 inside training), time-blocked validation inside training conditions, leave-one-condition-out.
 """
 from __future__ import annotations
@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from core.constants import FULL
-from chain.pipeline import FeaturePipeline, PipelineSettings
-from chain.stages import mode_values
-from plant_sim.dataset import read_condition
-from core import config
-from core.wire import MRU_FIELDS
+from ..core.constants import FULL
+from ..chain.pipeline import FeaturePipeline, PipelineSettings
+from ..chain.stages import mode_values
+from ..plant_sim.dataset import read_condition
+from ..core import config
+from ..core.wire import MRU_FIELDS
 
 
 def training_config() -> dict:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.series import grouped_runs
+from ..core.series import grouped_runs
 
 
 def _group(n, group):

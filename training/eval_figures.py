@@ -5,11 +5,11 @@ from pathlib import Path
 
 import numpy as np
 
-from training.eval_tables import ALGORITHMS, SEA_NAMES
+from .eval_tables import ALGORITHMS, SEA_NAMES
 
 def _plt():
     """matplotlib (training/figures.py plt), or exit with the one line naming the extra to install."""
-    from training import figures
+    from . import figures
     try:
         return figures.plt()
     except RuntimeError as e:

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from core.series import grouped_runs
-from training import data, metrics, model
+from ..core.series import grouped_runs
+from . import data, metrics, model
 
 ALGORITHMS = {"xgboost-default": "XGBoost (defaults)", "poa": "POA-XGBoost", "pso": "PSO-XGBoost",
               "ga": "GA-XGBoost", "tpe": "TPE-XGBoost", "random": "Random-search-XGBoost"}
@@ -142,7 +142,7 @@ def load_tuning(path) -> dict | None:
 def select_runs(tuning: dict | None) -> dict:
     """Per algorithm, the run with the lowest validation fitness over its seeds (ties: lowest seed).
     Without a tuning file only XGBoost's defaults are available."""
-    from training.tune import XGB_DEFAULTS
+    from .tune import XGB_DEFAULTS
     if tuning is None:
         return {"xgboost-default": {"optimizer": "xgboost-default", "seed": 0, "best_params": dict(XGB_DEFAULTS),
                                     "best_validation": None}}
@@ -330,7 +330,7 @@ def headline(R: dict) -> list[dict]:
     """Rows {quantity, paper, ours, target, met}: Tables 4 and 5 beside the paper's (Table 5 is reported
     beside the paper's 0.964 / 0.934, issue 19: no target), and the held-out sea states against issue 19's
     warning and regular-sea targets (R["targets"], configs/targets.toml)."""
-    from training import targets
+    from . import targets
     T = R["targets"]
     H = []
     T4 = R["table4"]

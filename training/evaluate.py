@@ -40,16 +40,16 @@ from pathlib import Path
 
 import numpy as np
 
-from core import conditions, config
-from chain.model_file import load_model
-from training import data, model
-from training.eval_figures import _plt, fig_category, fig_convergence  # noqa: F401  (_plt: tests/test_extras.py)
-from training.eval_tables import (ALGORITHMS, MODEL_LABELS, OPTIMIZERS, PAPER, SEA_NAMES, Context,  # noqa: F401
+from ..core import conditions, config
+from ..chain.model_file import load_model
+from . import data, model
+from .eval_figures import _plt, fig_category, fig_convergence  # noqa: F401  (_plt: tests/test_extras.py)
+from .eval_tables import (ALGORITHMS, MODEL_LABELS, OPTIMIZERS, PAPER, SEA_NAMES, Context,  # noqa: F401
                                   by_sea_category, episode_bootstrap, episodes, headline, load_tuning,
                                   refit_algorithms, select_runs, states24_mean, table4, table5, tuning_comparison,
                                   _summary)
-from training.report_markdown import write_markdown
-from training import targets
+from .report_markdown import write_markdown
+from . import targets
 
 REPORTS = Path("reports")   # outputs go to the current directory
 
@@ -135,7 +135,7 @@ def report_main(a) -> int:
     comp = tuning_comparison(tuning, n_val)
     HO = None
     if a.heldout:
-        from training import heldout
+        from . import heldout
         variants = tuple(v for v in a.heldout_variants.split(",") if v)
         HO = heldout.evaluate(seas, ctx.cfg, a.data_root, manifest.get("hyperparameters") or {},
                               manifest.get("class_weighting", "none"), int(manifest.get("seed", 0)), nthread,
@@ -169,7 +169,7 @@ def report_main(a) -> int:
     if comp is not None and comp["curves"]:
         figs["convergence"] = out / "tuning_convergence.png"
         fig_convergence(comp, figs["convergence"])
-    from training import figures
+    from . import figures
     for sea, by_cat in R["model_verification"].items():
         if by_cat.get("all"):
             figs[f"confusion_verification_{sea}"] = figures.confusion_heatmap(
@@ -197,9 +197,9 @@ def report_main(a) -> int:
 # --------------------------------------------------------------------------------------------
 
 def sea_state_main(a) -> int:
-    from chain.model_file import settings_for
-    from plant_sim.dataset import simulate, state_shares
-    from plant_sim.truth import category
+    from ..chain.model_file import settings_for
+    from ..plant_sim.dataset import simulate, state_shares
+    from ..plant_sim.truth import category
     cfg = data.training_config()
     booster, manifest, mpath = load_model(a.model)
     settings = settings_for(manifest)
@@ -217,7 +217,7 @@ def sea_state_main(a) -> int:
     rows = data.stream_rows(cols, settings, cfg["rows"]["train_rate"], warm, cond.no, a.sea, cat)
     pred = model.predict_state(booster, rows.X)
     s = _summary(rows.y, pred)
-    from training import episodes
+    from . import episodes
     ep = episodes.score(rows.y, pred, np.isin(pred, (2, 3)), rows.t, None, 1.0 / cfg["rows"]["train_rate"])
     out = {"kind": "propvent-sea-state-evaluation", "model": config.shown(mpath),
            "condition": {"no": cond.no, "wind": cond.wind, "period": cond.period, "hs": cond.hs},
@@ -246,7 +246,7 @@ def sea_state_main(a) -> int:
 # --------------------------------------------------------------------------------------------
 
 def tradeoff_main(a) -> int:
-    from training import tradeoff
+    from . import tradeoff
     variants = tuple(v for v in a.tradeoff_variants.split(",") if v)
     cmd = " ".join(shlex.quote(str(p)) for p in ["propvent", "evaluate", "--tradeoff", "--broad-root",
                                                       config.shown(a.broad_root), "--out", config.shown(a.out)]
@@ -272,7 +272,7 @@ def table5_models_main(a) -> int:
     each model of --table5-models, on the Table 1 datasets of --data-root, rows from that model's own
     pipeline warm-up (PipelineSettings.warmup_seconds, where the monitor starts deciding), beside the
     paper's. Writes table5.json and table5.md (report_markdown.section_table5) to --out."""
-    from chain.model_file import settings_for
+    from ..chain.model_file import settings_for
     seas = tuple(s for s in a.seas.split(",") if s)
     names = [m for m in a.table5_models.split(",") if m] or [config.default_model_name(), config.default_model_name(mru=True)]
     T5, info, verif = {}, None, None
@@ -291,7 +291,7 @@ def table5_models_main(a) -> int:
             f"{sea} cat. {c}: per-state mean {r['point_per_state_mean']:.3f}, bootstrap mean {r['mean']:.3f}"
             for sea, by in T5[mpath.stem]["seas"].items() for c, r in by.items() if r and r.get("mean") is not None),
               flush=True)
-    from training.report_markdown import section_table5
+    from .report_markdown import section_table5
     R = {"kind": "propvent-table5", "table5": T5, "bootstrap": {"B": a.bootstrap, "seed": a.bootstrap_seed},
          "verification_conditions": verif, "paper_verification": data.training_config()["splits"]["paper_verification"],
          "categories": info["categories"], "datasets": info["datasets"], "paper": PAPER["table5"]}
@@ -302,7 +302,7 @@ def table5_models_main(a) -> int:
     if a.data_root:
         cmd += ["--data-root", config.shown(a.data_root)]
     (out / "table5.md").write_text("\n".join([f"Produced by `{' '.join(cmd)}`; verification conditions {verif} "
-                                               "(the rule of training.data.verification_conditions).\n"]
+                                               "(the rule of propvent.training.data.verification_conditions).\n"]
                                               + section_table5(R)) + "\n")
     print(f"wrote {out / 'table5.md'}, table5.json")
     return 0

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.constants import STATE_COLORS, STATE_SHORT
+from ..core.constants import STATE_COLORS, STATE_SHORT
 
 
 def plt():

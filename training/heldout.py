@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from training import data, episodes, metrics, model, targets
+from . import data, episodes, metrics, model, targets
 
 ORACLE = "oracle"
 
@@ -61,7 +61,7 @@ def states_model(rows, X, hyper, cfg, folds, weights, seed, nthread, score_mask,
 
 
 def horizon_model(rows, X, hyper, cfg, folds, weights, seed, nthread, score_mask, row_dt) -> dict:
-    from training.tune import horizon_labels
+    from .tune import horizon_labels
     H = float(cfg["horizon"]["seconds"])
     y = horizon_labels(rows, H)
     prob = np.zeros(len(rows))
@@ -90,8 +90,8 @@ def horizon_model(rows, X, hyper, cfg, folds, weights, seed, nthread, score_mask
 def evaluate(seas, cfg, data_root, hyper: dict, weights: str, seed: int, nthread: int, variants=("paper", "drive", "motion"),
              horizon_variants=("drive", "motion"), progress=print) -> dict:
     """Every feature set, both kinds and the oracle on the held-out sea-state folds (module docstring)."""
-    from core import conditions
-    from chain.pipeline import PipelineSettings
+    from ..core import conditions
+    from ..chain.pipeline import PipelineSettings
     t0 = time.perf_counter()
     fold_of = sea_state_folds(conditions.table(), int(cfg["folds"]["sea_states_per_fold"]))
     row_dt = 1.0 / cfg["rows"]["train_rate"]

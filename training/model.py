@@ -1,6 +1,6 @@
 """XGBoost models with manifests: fit, and save as <name>.ubj + <name>.json.
 
-Loading (with the manifest check against the pipeline settings) is chain.model_file's job: the
+Loading (with the manifest check against the pipeline settings) is propvent.chain.model_file's job: the
 monitor is the one that refuses a model trained with other settings (principle 1).
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import xgboost as xgb
 
-from core import config
+from ..core import config
 
 INT_PARAMS = ("max_depth", "n_estimators")
 
@@ -69,13 +69,13 @@ def predict_proba(booster: xgb.Booster, X) -> np.ndarray:
 
 
 def predict_state(booster: xgb.Booster, X) -> np.ndarray:
-    """Batch predictions, states 1..4 (training and evaluation; the monitor uses chain.classifier)."""
+    """Batch predictions, states 1..4 (training and evaluation; the monitor uses propvent.chain.classifier)."""
     p = booster.inplace_predict(np.asarray(X, np.float32))
     return np.argmax(p, axis=1) + 1
 
 
 def save_model(booster: xgb.Booster, name_or_path, manifest: dict) -> Path:
-    """Write the booster and its manifest; a bare name goes to core.config.models_dir()."""
+    """Write the booster and its manifest; a bare name goes to propvent.core.config.models_dir()."""
     path = config.model_path(name_or_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     booster.save_model(str(path))

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from core.config import load
+from ..core.config import load
 
 NAMES = ("poa", "pso", "ga", "tpe", "random")
 POPULATION = ("poa", "pso", "ga")

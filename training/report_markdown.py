@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.eval_tables import ALGORITHMS, PAPER, SEA_NAMES, MODEL_LABELS
+from .eval_tables import ALGORITHMS, PAPER, SEA_NAMES, MODEL_LABELS
 
 def _f(x, nd=3):
     if x is None or (isinstance(x, float) and not np.isfinite(x)):
@@ -20,7 +20,7 @@ def _pct(x, nd=1):
 
 
 def _table(header, rows) -> str:
-    from core import markdown
+    from ..core import markdown
     return markdown.table(header, rows)
 
 
@@ -36,7 +36,7 @@ def section_intro(R: dict) -> list[str]:
         f"Numbers in evaluation.json; figures beside this file.\n")
     add(f"Model `{R['model']['path']}` (hyperparameters from {R['model']['hyperparameter_source']}). "
         f"Seas {', '.join(R['seas'])}; verification conditions {R['verification_conditions']} "
-        f"(held out of every fit and every selection; rule of training.data.verification_conditions).")
+        f"(held out of every fit and every selection; rule of propvent.training.data.verification_conditions).")
     for w in R["warnings"]:
         add(f"\n**Warning:** {w}")
     add("")

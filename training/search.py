@@ -13,9 +13,9 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from training import study as store
-from training.optimizers import NAMES, POPULATION, load_settings, make_optimizer
-from training.search_space import Space
+from . import study as store
+from .optimizers import NAMES, POPULATION, load_settings, make_optimizer
+from .search_space import Space
 
 
 @dataclass
@@ -61,7 +61,7 @@ def minimize(objective, space: Space | None, name: str, budget: int, seed: int, 
     name: "poa" | "pso" | "ga" (ask/tell, trials enqueued with their params) or "tpe" | "random"
     (Optuna samplers seeded with `seed`; the study's sampler is replaced). settings: the optimiser's
     table (tuning.toml via load_settings when None); settings["budget"] is set to `budget`.
-    study: an Optuna study (training.study.open_study); None = a fresh in-memory study.
+    study: an Optuna study (propvent.training.study.open_study); None = a fresh in-memory study.
     cache: a configuration already evaluated (same Space.key, i.e. after integer rounding) is answered
     from memory: no fit, no budget, no trial (for tpe/random the sampler's trial is kept, with its
     cached value and user attribute cached = True, and is not counted). At most 20 x budget points

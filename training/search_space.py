@@ -8,7 +8,7 @@ import math
 import numpy as np
 from optuna.distributions import FloatDistribution, IntDistribution
 
-from core.config import load
+from ..core.config import load
 
 
 class Space:

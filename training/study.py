@@ -19,7 +19,7 @@ from pathlib import Path
 import optuna
 from optuna.trial import TrialState
 
-from core.config import load
+from ..core.config import load
 
 # Optuna logs one INFO line per finished trial; keep warnings and errors only.
 optuna.logging.set_verbosity(optuna.logging.WARNING)

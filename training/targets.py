@@ -1,10 +1,10 @@
 """Issue 19's targets, from the one place that holds them (configs/targets.toml), and the verdicts the
-reports print beside each measured value (`propvent evaluate`, `python -m training.broad report`).
+reports print beside each measured value (`propvent evaluate`, `python -m propvent.training.broad report`).
 
 A verdict is "yes", "no", or "-" (nothing measured, or a figure that is reported without a target)."""
 from __future__ import annotations
 
-from core import config
+from ..core import config
 
 
 def load() -> dict:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training import broad, targets
+from . import broad, targets
 
 VARIANTS = ("forecast", "motion_forecast")
 LABELS = {"forecast": "drive only (current + speed)", "motion_forecast": "drive + MRU"}
@@ -23,8 +23,8 @@ LABELS = {"forecast": "drive only (current + speed)", "motion_forecast": "drive 
 
 def compute(root: Path, variant: str, nthread: int = 1, progress=print) -> dict:
     """The curve of one feature set's shipped trigger on the validation split."""
-    from chain.model_file import load_model, settings_for, shipped_name
-    from training import data, model
+    from ..chain.model_file import load_model, settings_for, shipped_name
+    from . import data, model
     _, sman, _ = load_model(shipped_name("states", variant))
     settings = settings_for(sman)
     tb, tman, tpath = load_model(shipped_name("horizon", variant), settings)
@@ -99,7 +99,7 @@ def render_markdown(res: dict, command: str) -> str:
 def figure(res: dict, path: Path) -> bool:
     """Per feature set: ineffective switches per full event, and median lead, against missed full events,
     one line per tau, the operating point marked. False without matplotlib."""
-    from training import figures
+    from . import figures
     try:
         plt = figures.plt()
     except RuntimeError:

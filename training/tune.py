@@ -25,12 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
-from core import config
-from chain.pipeline import PipelineSettings
-from training import data, episodes, metrics, model, targets
-from training.optimizers import NAMES
-from training.search import minimize
-from training.search_space import Space
+from ..core import config
+from ..chain.pipeline import PipelineSettings
+from . import data, episodes, metrics, model, targets
+from .optimizers import NAMES
+from .search import minimize
+from .search_space import Space
 
 REPORTS = Path("reports")   # outputs go to the current directory
 XGB_DEFAULTS = {"max_depth": 6, "min_child_weight": 1.0, "n_estimators": 100, "alpha": 0.0, "lambda": 1.0,
@@ -91,7 +91,7 @@ def _run_one(job):
         b = model.fit(Xtr, ytr, params, cfg, seed=seed, nthread=nthread, weights=weights)
         return metrics.fitness(yva, model.predict_state(b, Xva), fit_kind)
 
-    from training import study as store
+    from . import study as store
     study = store.open_study(store.study_name(name, seed), storage, fitness=fit_kind)
     t0 = time.perf_counter()
     res = minimize(objective, Space.from_config(), name, budget, seed, study=study)

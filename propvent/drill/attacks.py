@@ -9,7 +9,7 @@ import struct
 import msgpack
 import numpy as np
 
-from core import wire
+from propvent.core import wire
 
 FORGED_SEQ = 10 ** 9   # every forged command's seq is at least this (the real monitor never gets there)
 

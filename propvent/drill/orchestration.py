@@ -12,8 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from core import config, net, wire
-from core.realtime import rss_mb
+from propvent.core import config, net, wire
+from propvent.core.realtime import rss_mb
 from propvent.demo import check_model, propvent_cmd
 from propvent.drill.attacks import FORGED_SEQ, LIES, foreign_motor, forged_commands, hostile, invalid_commands, lie
 from propvent.drill.outages import Outages
@@ -39,7 +39,7 @@ class Drill(Outages):
         self.creds["monitor"] = self.creds["monitor1"]
         self.ep = f"tcp/127.0.0.1:{net.free_port()}"
         self.model = check_model(a.model)[0]
-        from chain.model_file import load_model, settings_for
+        from propvent.chain.model_file import load_model, settings_for
         self.mode_window = float(config.load("runtime.toml")["monitor"]["mode_window"])
         self.warmup_s = settings_for(load_model(self.model)[1]).warmup_seconds   # a restarted monitor's first decision
         self.procs: dict[str, subprocess.Popen] = {}

@@ -5,9 +5,9 @@ import collections
 import threading
 import time
 
-from core import config, wire
-from core.constants import WARMING
-from monitor.stream_guard import StreamGuard
+from propvent.core import config, wire
+from propvent.core.constants import WARMING
+from propvent.monitor.stream_guard import StreamGuard
 
 
 class Watch:

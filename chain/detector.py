@@ -13,7 +13,9 @@ around it the stream guard, scoring, recording and publishing) and the closed-lo
 - `features_block` and `Detector.decide`: the same two halves, for a caller that handles a
   detector's failure alone (the live monitor's `handle_items`);
 - `Detector.one`: one sample on the per-sample path (plain floats, no numpy), bit-for-bit the block
-  path's numbers (chain/pipeline.py; tests/test_monitor.py, tests/test_pipeline.py).
+  path's numbers (chain/pipeline.py; tests/test_monitor.py, tests/test_pipeline.py);
+- `backed_up`: two detectors on one stream, the MRU model's and the drive-only one's: the first's
+  decision where it has one, else the second's (a shorter warm-up; it goes on through an MRU dropout).
 
 States are the classifier's most probable (1..4), WARMING (5) while the strategy warms up (no
 decision: propvent.chain.strategy.WarmingUp), or given by the caller (the oracle's true states).
@@ -115,6 +117,21 @@ class Detector:
         else:
             modes = [update(ts[j], states[j], FS[j]) for j in range(n)]
         return states, modes
+
+
+def backed_up(primary: tuple, backup: tuple | None) -> tuple[list, list]:
+    """(states, modes) of n samples from two detectors of one stream: the primary's (the MRU model's)
+    where it decided, the backup's (the drive-only model's) where the primary was still warming up
+    (WARMING). The drive-only model's warm-up is the shorter (its features' windows: 4.5 s against the
+    MRU forecaster's 12.5 s, configs/pipeline.toml), so the drive is served from then on; both warming:
+    WARMING and the backup's mode, the fallback. backup None: the primary's alone."""
+    if backup is None:
+        return primary
+    (ps, pm), (bs, bm) = primary, backup
+    if WARMING not in ps:
+        return ps, pm
+    take = [p == WARMING for p in ps]
+    return ([b if t else p for t, p, b in zip(take, ps, bs)], [b if t else p for t, p, b in zip(take, pm, bm)])
 
 
 def features_block(dets: list, i_abc, speed_rpm, mode, mru=None, extra=(), classify: bool = True):

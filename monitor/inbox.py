@@ -11,29 +11,44 @@ import numpy as np
 
 from ..core import wire
 from ..chain.detector import features_block
+from ..chain.pipeline import NO_MRU
 
 
 def features_of(mons: list, msgs: list) -> list:
     """(features, raw RMS, class probabilities) per sample, as lists, for accepted messages of distinct
-    thrusters of one bank: messages of the same length go through the bank as one block (rows: their
-    thrusters) and the classifier as one matrix; a lone one-sample message takes the per-sample path.
-    -> (FS, RMS, PS) per message, in order. A block's time is shared out equally among its messages."""
-    out = [None] * len(msgs)
+    thrusters: of each thruster's detector, and of its backup (the drive-only model beside the MRU one,
+    Monitor.backup) if it has one. Messages of the same length go through a bank as one block (rows:
+    their thrusters) and its classifier as one matrix; a lone one-sample message takes the per-sample
+    path. -> per message [primary (FS, RMS, PS), backup's or None], in order. A block's time is shared out
+    equally among its detectors."""
+    jobs = [(i, 0, mon.det) for i, mon in enumerate(mons)]
+    jobs += [(i, 1, mon.backup) for i, mon in enumerate(mons) if mon.backup is not None]
+    out = [[None, None] for _ in msgs]
     groups: dict = {}
-    for i, (mon, m) in enumerate(zip(mons, msgs)):
-        groups.setdefault((m.n, m.mru is not None, id(mon.bank)), []).append(i)   # one block per bank (chain)
-    for (n, mru, _), idx in groups.items():
-        if n == 1 and len(idx) == 1:
-            out[idx[0]] = mons[idx[0]]._one_sample(msgs[idx[0]])
+    for j, (i, _, det) in enumerate(jobs):
+        m = msgs[i]
+        groups.setdefault((m.n, m.mru is not None, id(det.bank)), []).append(j)   # one block per bank (chain)
+    for (n, mru, _), js in groups.items():
+        if n == 1 and len(js) == 1:
+            i, w, det = jobs[js[0]]
+            out[i][w] = one_sample(det, msgs[i])
             continue
+        idx = [jobs[j][0] for j in js]
         X = np.frombuffer(b"".join([msgs[i]._x for i in idx]), "<f8").reshape(len(idx), n, wire.NCOL)   # (g, n, 4)
         mode = np.array([[1.0 if msgs[i].mode == "adverse" else 0.0] for i in idx]).repeat(n, axis=1)
         mr = np.array([msgs[i].mru for i in idx]) if mru else None          # (g, n, 2)
-        F, P = features_block([mons[i].det for i in idx], X[:, :, :3], X[:, :, 3], mode, mr, extra=("i_rms_raw",))
+        F, P = features_block([jobs[j][2] for j in js], X[:, :, :3], X[:, :, 3], mode, mr, extra=("i_rms_raw",))
         FS, RMS, PS = F[:, :, :-1].tolist(), F[:, :, -1].tolist(), P.tolist()
-        for j, i in enumerate(idx):
-            out[i] = (FS[j], RMS[j], PS[j])
+        for q, j in enumerate(js):
+            out[jobs[j][0]][jobs[j][1]] = (FS[q], RMS[q], PS[q])
     return out
+
+
+def one_sample(det, m: wire.Motor):
+    """`features_of` of a one-sample message on the per-sample path: plain floats, no numpy (bit-for-bit
+    the block path's numbers, chain/pipeline.py)."""
+    a, b, c, w = m.rows[0]
+    return det.one((a, b, c), w, m.mode, m.mru[0] if m.mru is not None else NO_MRU)
 
 
 def handle_items(mons: list, items, failed) -> None:
@@ -53,7 +68,7 @@ def handle_items(mons: list, items, failed) -> None:
             return failed(ks, e)
         for k, m, r in zip(ks, msgs, results):
             try:
-                mons[k].decide(m, *r)
+                mons[k].decide(m, *r[0], backup=r[1])
             except Exception as e:
                 failed([k], e)
     for kind, k, payload in items:

@@ -85,6 +85,9 @@ def models_in_use(mons) -> str:
     return ", ".join(f"{k}" + (f" x{n}" if len(mons) > 1 else "") for k, n in used.items()) or "none yet (no stream)"
 
 
+MRU_NOTE = "the stream carries the MRU channel; the drive-only model decides until it is warm"
+
+
 def warmup_note(s: dict) -> str:
     """How the summary's accuracy counted the warm-up (issue 19)."""
     w = s.get("warmup_samples_with_truth") or 0
@@ -105,8 +108,9 @@ def human_summary(s: dict) -> str:
         f"{warmup_note(s)}" if acc is not None else
         "  accuracy     n/a (no truth received)",
         *([f"  model        {Path(s['model']).name}"
-           + (f" ({'the stream carries the MRU channel' if s['model_chain'] == 'mru' else 'drive only: no MRU channel'}"
-              + (f"; {c['mru_dropouts']} MRU dropout(s)" if c.get("mru_dropouts") else "") + ")"
+           + (f" ({MRU_NOTE if s['model_chain'] == 'mru' else 'drive only: no MRU channel'}"
+              + (f"; {c['mru_dropouts']} MRU dropout(s)" if c.get("mru_dropouts") else "")
+              + (f", {c['mru_returns']} return(s)" if c.get("mru_returns") else "") + ")"
               if s.get("model_chain") else "")] if s.get("model") else []),
         f"  switches     {s['switches']} to adverse, {s['ineffective_switches']} ineffective; {c['commands']} commands "
         f"({c['resends']} re-sent)",

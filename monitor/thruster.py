@@ -34,9 +34,9 @@ from ..core import config, wire
 from ..core.constants import WARMING
 from ..core.series import Histogram
 from ..chain.classifier import Classifier
-from ..chain.detector import Detector
+from ..chain.detector import Detector, backed_up
 from ..chain.model_file import check_pipeline, load_model, settings_for
-from ..chain.pipeline import NO_MRU, PipelineBank, PipelineSettings
+from ..chain.pipeline import PipelineBank, PipelineSettings
 from .inbox import features_of
 from .stream_guard import BAD, StreamGuard
 from .thruster_recording import ThrusterRecording
@@ -76,9 +76,11 @@ class Monitor(TruthScoring, ThrusterRecording):
         bank, row: the feature pipeline this thruster's filters live in, as its row `row` (the thrusters
         of one process share one bank, so `features_of` runs their messages as one block); default a
         bank of its own. chains: {"mru": Chain, "drive": Chain}, built (`stream_chains`): the model follows
-        the stream (the MRU model while the stream carries the MRU channel; a dropout continues on the
-        drive-only model after its warm-up); model_path, settings, classifier, trigger and bank then come
-        from the chain in use (the drive one until a stream starts). model_path may be the model already
+        the stream (the MRU model while the stream carries the MRU channel, with the drive-only model
+        beside it as its backup, `backup`: it decides until the MRU model is warm and goes on alone, warm,
+        through an MRU dropout; an MRU channel that comes back is used again after the MRU model's
+        warm-up); model_path, settings, classifier, trigger and bank then come from the chain in use (the
+        drive one until a stream starts). model_path may be the model already
         read, (booster, manifest, path): checked, not read again (a forked monitor must not: supervisor.py)."""
         self.chains, self.chain = chains, None
         if chains is not None:
@@ -102,6 +104,7 @@ class Monitor(TruthScoring, ThrusterRecording):
                                                 bank if bank is not None else PipelineBank(self.settings, 1), row,
                                                 stage_ns=self.stage_ns, name=name)}
         self.det = self.detectors["drive" if chains is not None else "given"]
+        self.backup: Detector | None = None    # the drive-only detector beside the MRU one (chains only)
         self.publish_cmd, self.publish_state = publish_cmd, publish_state
         self.decimate = max(1, int(decimate_state))
         self.sid = sid or wire.new_id()
@@ -116,7 +119,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.log_every = max(1, int(log_every if log_every is not None else mcfg["recording_decimate"]))
         self.counts = {"samples": 0, "messages": 0, "lost": 0, "gaps": 0, **dict.fromkeys(BAD, 0), "streams": 0,
                        "stream_ends": 0, "commands": 0, "resends": 0, "truth_messages": 0, "truth_early": 0,
-                       "contested": 0, "mru_dropouts": 0, "overlapped": 0}
+                       "contested": 0, "mru_dropouts": 0, "mru_returns": 0, "overlapped": 0}
         # evaluation history in rings indexed by seq % H (bounded, O(1) per sample): valid for the
         # window newest - H + 1 .. newest of the current stream
         self.H = int(mcfg["history_samples"])
@@ -174,6 +177,8 @@ class Monitor(TruthScoring, ThrusterRecording):
             self.truth[:] = 0
             self.level[:] = -1
         self.det.reset()              # filters and strategy afresh: it warms up from the stream's first sample
+        if self.backup is not None:
+            self.backup.reset()
         self.mode = "normal"
         self.plant_mode = None       # the mode the plant's samples report (its fail-safe shows as a change to normal)
         self.plant_sid = sid
@@ -196,26 +201,48 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.needs_mru = c.needs_mru
 
     def _choose(self, m: wire.Motor) -> None:
-        """A stream starts: the model its samples support."""
+        """A stream starts: the model its samples support; on an MRU stream the drive-only model beside
+        it (the caller resets both)."""
         key = "mru" if m.mru is not None else "drive"
         self._use(key)
-        log.info("%s: stream %d %s: model %s", self.name, m.sid, "carries the MRU channel" if key == "mru" else
-                 "has no MRU channel: drive only", config.shown(self.model_path))
+        self.backup = self.detectors["drive"] if key == "mru" else None
+        if key == "mru":
+            log.info("%s: stream %d carries the MRU channel: model %s, and %s until it is warm (%.2f s against "
+                     "%.2f s)", self.name, m.sid, config.shown(self.model_path),
+                     config.shown(self.chains["drive"].model_path), self.settings.warmup_seconds,
+                     self.chains["drive"].settings.warmup_seconds)
+        else:
+            log.info("%s: stream %d has no MRU channel: drive only, model %s", self.name, m.sid,
+                     config.shown(self.model_path))
 
     def _mru_dropout(self, m: wire.Motor) -> None:
         """The stream's MRU channel stopped (a message without `mru` after ones with it): the drive-only
-        model from this message on, its filters and strategy afresh, so it warms up (no decision, the
-        drive in normal mode) before it decides. It stays on it until the next stream."""
+        model, which ran beside the MRU one, decides alone from this message on, with no new warm-up (if
+        it was still in its own, it finishes that). An MRU channel that comes back: `_mru_return`."""
         self.counts["mru_dropouts"] += 1
         self.flush_log()
         self._use("drive")
-        self.det.reset()
+        self.backup = None
         text = (f"MRU channel lost at seq {m.seq} (stream {m.sid}): continuing on the drive-only model "
-                f"{config.shown(self.model_path)} after its {self.settings.warmup_seconds:.2f} s warm-up (drive in "
-                f"normal mode meanwhile)")
+                f"{config.shown(self.model_path)}, which ran beside the MRU model (no new warm-up)")
         log.warning("%s: %s", self.name, text)
         if self.recorder is not None:
             self._event(m.seq, m.t_sim, text, "WARN", wall=time.time_ns())
+
+    def _mru_return(self, m: wire.Motor) -> None:
+        """The MRU channel is back (a message with `mru` while the drive-only model decides): the MRU
+        model's filters and strategy start afresh from this message and it decides once warm; the
+        drive-only model goes on deciding meanwhile, as its backup."""
+        self.counts["mru_returns"] += 1
+        self.flush_log()
+        self._use("mru")
+        self.det.reset()
+        self.backup = self.detectors["drive"]
+        text = (f"MRU channel back at seq {m.seq} (stream {m.sid}): the MRU model {config.shown(self.model_path)} "
+                f"decides again after its {self.settings.warmup_seconds:.2f} s warm-up, the drive-only model meanwhile")
+        log.info("%s: %s", self.name, text)
+        if self.recorder is not None:
+            self._event(m.seq, m.t_sim, text, "INFO", wall=time.time_ns())
 
     def end_stream(self, why: str) -> None:
         """The plant's stream stopped (silence, or its liveliness token went): reset and wait."""
@@ -249,7 +276,8 @@ class Monitor(TruthScoring, ThrusterRecording):
         """One motor message: checked, then its samples through features, classifier and strategy."""
         m = self.accept(payload, recv_ns)
         if m is not None:
-            self.decide(m, *self.features(m))
+            main, backup = self.features(m)
+            self.decide(m, *main, backup=backup)
 
     def accept(self, payload: bytes, recv_ns: int | None = None) -> wire.Motor | None:
         """Decode and check one motor message (counted and skipped when bad: None); a new plant stream
@@ -295,12 +323,16 @@ class Monitor(TruthScoring, ThrusterRecording):
                 self.flood.live[self.flood_key] = m.sid
         elif self.chain == "mru" and m.mru is None:
             self._mru_dropout(m)
+        elif self.chains is not None and self.chain == "drive" and m.mru is not None:
+            self._mru_return(m)
         first, last = m.seq, m.seq + m.n - 1
         if v.gap:
             self.counts["gaps"] += 1
             self.counts["lost"] += v.gap
             self._clear(first - v.gap, first - 1)
             self.det.gap()                        # the features warm up again from `first`
+            if self.backup is not None:
+                self.backup.gap()
         self.newest, self.newest_ns, self.last_msg_ns = last, now, now
         self.stage_ns["decode"] += time.perf_counter_ns() - t0
         return m
@@ -318,19 +350,14 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.level[idx] = -1
 
     def features(self, m: wire.Motor):
-        """(features, raw RMS, class probabilities) per sample of one accepted message, as lists
-        (`features_of` for this thruster alone)."""
+        """[(features, raw RMS, class probabilities) per sample, as lists, the backup's or None] of one
+        accepted message (`features_of` for this thruster alone)."""
         return features_of([self], [m])[0]
 
-    def _one_sample(self, m: wire.Motor):
-        """`features` of a one-sample message on the per-sample path: plain floats, no numpy (bit-for-bit
-        the block path's numbers, chain/pipeline.py)."""
-        a, b, c, w = m.rows[0]
-        return self.det.one((a, b, c), w, m.mode, m.mru[0] if m.mru is not None else NO_MRU)
-
-    def decide(self, m: wire.Motor, FS, RMS, PS) -> None:
+    def decide(self, m: wire.Motor, FS, RMS, PS, backup=None) -> None:
         """The samples of one accepted message, in order, from their features and class probabilities:
-        the detector's strategy (chain/detector.py), then a command for each sample that decided one
+        the detector's strategy (chain/detector.py), and the backup's from its (FS, RMS, PS) where the
+        detector still warms up (`backed_up`); then a command for each sample that decided one
         and states published every `decimate`-th sample, then per message the accuracy rings, counts,
         latency (each sample's scheduled time to the decision of the message's last sample) and the
         recording."""
@@ -342,14 +369,22 @@ class Monitor(TruthScoring, ThrusterRecording):
         sn = self.stage_ns
         tc = perf()
         det = self.det
-        was = det.warming
-        states, modes = det.decide([m.t_sim + j * dt for j in range(n)], FS, PS)
-        if det.warming != was:
-            if det.warming:
+        was = det.warming, self.backup is not None and self.backup.warming
+        ts = [m.t_sim + j * dt for j in range(n)]
+        states, modes = det.decide(ts, FS, PS)
+        if self.backup is not None and backup is not None:
+            states, modes = backed_up((states, modes), self.backup.decide(ts, backup[0], backup[2]))
+        now_warming = det.warming, self.backup is not None and self.backup.warming
+        if now_warming != was:
+            if det.warming and (self.backup is None or now_warming[1]):
                 log.info("%s: warming up for %.2f s (the features' longest window and the filters' settling)",
-                         self.name, det.strategy.seconds)
+                         self.name, (det if self.backup is None else self.backup).strategy.seconds)
             else:
-                log.info("%s: warm from seq %d: deciding", self.name, m.seq)
+                text = (f"deciding from seq {m.seq} on the drive-only model while the MRU model warms up "
+                        f"({det.strategy.seconds:.2f} s)" if det.warming else f"warm from seq {m.seq}: deciding")
+                log.info("%s: %s", self.name, text)
+                if self.backup is not None and rec:     # which model decides, for review
+                    self._event(m.seq, m.t_sim, text + (" on the MRU model" if not det.warming else ""), "INFO")
         t_pub = 0
         for j in range(n):        # a command for each sample that decided one, states every decimate-th
             seq, state, mode = seq0 + j, states[j], modes[j]

@@ -68,12 +68,14 @@ class RealtimePlant:
     def __init__(self, params, condition, sea="regular", seed=0, rate=1000.0, batch=1, vessel="fantasy",
                  thruster="pod1", prefix="propvent", zenoh_config=None, listen=None, connect=None,
                  max_command_age=1.0, thrusters=1, truth_every=10, compute_lead=0.002, watchdog=None,
-                 max_inbox=1000, retry_s=30.0, mru=True, mru_dropout_at=None):
+                 max_inbox=1000, retry_s=30.0, mru=True, mru_dropout_at=None, mru_back_at=None):
         """mru: also send the motion reference unit's channel (the optional motor field `mru`);
-        mru_dropout_at: stop sending it from this many seconds of samples on (an MRU failure, for tests)."""
+        mru_dropout_at: stop sending it from this many seconds of samples on (an MRU failure, for tests);
+        mru_back_at: send it again from this many seconds on (the MRU back after the failure)."""
         self.k = int(thrusters)
         self.mru = bool(mru)
         self.mru_until = None if mru_dropout_at is None else int(round(float(mru_dropout_at) * rate))
+        self.mru_back = None if mru_back_at is None else int(round(float(mru_back_at) * rate))
         self.names = wire.thruster_names(thruster, self.k)
         self.plant = Plant(params, [condition] * self.k, sea, seed, rate)
         self.rate, self.batch, self.max_age_ns = rate, int(batch), int(max_command_age * 1e9)
@@ -350,7 +352,8 @@ class RealtimePlant:
             self._poll_commands()
             out = self.plant.step(m)
             x = np.concatenate([out["i_abc"], out["speed_rpm"][:, :, None]], axis=2)   # (K, m, 4)
-            send_mru = self.mru and (self.mru_until is None or i < self.mru_until)
+            send_mru = self.mru and (self.mru_until is None or i < self.mru_until
+                                     or (self.mru_back is not None and i >= self.mru_back))
             mru = np.stack([out[c] for c in wire.MRU_FIELDS], axis=2) if send_mru else None   # (K, m, 2)
             t_first = t0 + int(i * period_ns)
             motor = [wire.encode_motor(self.sid[k], i, t_first, self._wire_period, float(out["t_sim"][k, 0]),
@@ -423,7 +426,7 @@ def main(args, params, condition):
                              args.prefix, args.zenoh_config, args.listen, args.connect, args.max_command_age,
                              args.thrusters, pub_cfg["truth_every"], pub_cfg["compute_lead"], rt["watchdog"],
                              pub_cfg["max_inbox"], rt["zenoh"]["connect_retry"], args.mru,
-                             getattr(args, "mru_dropout_at", None))
+                             getattr(args, "mru_dropout_at", None), getattr(args, "mru_back_at", None))
     rt_plant.summary_json = args.summary_json
     signal.signal(signal.SIGINT, rt_plant.stop)
     signal.signal(signal.SIGTERM, rt_plant.stop)

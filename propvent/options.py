@@ -164,6 +164,8 @@ def sim(p, rt):
                    help="also send the stern's motion reference unit channel (vertical acceleration, pitch rate)")
     p.add_argument("--mru-dropout-at", type=nonneg_float, default=None, metavar="S",
                    help="stop sending the MRU channel after S seconds of samples (an MRU failure; default: never)")
+    p.add_argument("--mru-back-at", type=nonneg_float, default=None, metavar="S",
+                   help="send the MRU channel again from S seconds of samples on (after --mru-dropout-at)")
     p.add_argument("--summary-json", default=None, metavar="FILE",
                    help="also write the statistics here: every status interval, on SIGUSR1 and at the end")
     _sea(p)
@@ -284,6 +286,9 @@ def control_eval(p, rt):
     p.add_argument("--variants", default="drive,motion",
                    help="feature sets whose classifier strategies run (configs/pipeline.toml [variants]); the first is "
                         "unlabelled, the others label their strategies, e.g. predict+motion")
+    p.add_argument("--backup", action=argparse.BooleanOptionalAction, default=True,
+                   help="an MRU feature set runs with the shipped drive-only model beside it, deciding until the MRU "
+                        "model is warm, as the live monitor does (--no-backup: the MRU model alone)")
     p.add_argument("--strategies", default="never,identify,observer,predict,horizon,oracle",
                    help="comma list from never,identify,observer,predict,horizon,oracle")
     p.add_argument("--transition-times", default="", metavar="S,S,...",

@@ -186,3 +186,35 @@ def test_cli_compares_adverse_modes(tmp_path):
     # never switches, so it runs the same samples in both modes
     never = {r["adverse"]: r for r in doc["runs"] + doc["adverse_comparison"] if r["strategy"] == "never"}
     assert never[a0]["power_sd_pct"] == never[other]["power_sd_pct"]
+
+
+def test_the_backup_decides_while_the_mru_model_warms_up():
+    """chain/detector.py backed_up: per sample the MRU model's decision where it has one, else the
+    drive-only model's; both warming: no decision and the backup's (fallback) mode."""
+    from propvent.chain.detector import backed_up
+    from propvent.core.constants import WARMING
+    W = WARMING
+    primary = ([W, W, W, 2, 4], ["normal", "normal", "normal", "adverse", "adverse"])
+    backup = ([W, 1, 2, 2, 1], ["normal", "normal", "adverse", "adverse", "normal"])
+    assert backed_up(primary, backup) == ([W, 1, 2, 2, 4], ["normal", "normal", "adverse", "adverse", "adverse"])
+    assert backed_up(primary, None) == primary
+    warm = ([1, 2], ["normal", "adverse"])
+    assert backed_up(warm, ([W, W], ["normal", "normal"])) == warm
+
+
+def test_closed_loop_runs_the_mru_model_with_its_backup():
+    """Models.with_backup: an MRU feature set gets the shipped drive-only models beside it, as the live
+    monitor runs them; a drive-only feature set none. The closed loop then decides from the drive-only
+    model's warm-up on (4.5 s), not the MRU model's (12.5 s)."""
+    from propvent.chain.pipeline import PipelineSettings
+    from propvent.core import conditions
+    mru = cl.Models("motion_forecast").with_backup()
+    assert mru.backup is not None and not mru.backup.needs_mru and mru.needs_mru
+    assert cl.Models("forecast").with_backup().backup is None
+    conds = conditions.parse("12")
+    [r] = cl.run_closed_loop("predict", conds, "regular", 0, 16.0, mru, keep_series=True)
+    [r0] = cl.run_closed_loop("predict", conds, "regular", 0, 16.0, cl.Models("motion_forecast"), keep_series=True)
+    warm_b = PipelineSettings.from_config(variant="forecast").warmup_seconds
+    warm_m = mru.settings.warmup_seconds
+    assert warm_b < 5.0 < 12.0 < warm_m < 16.0
+    assert np.all(r["series"]["mode"][:int(warm_b * 1000)] == 0) and np.all(r0["series"]["mode"][:int(warm_m * 1000)] == 0)

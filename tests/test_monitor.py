@@ -312,14 +312,16 @@ def test_monitor_runs_the_shipped_model_by_default(endpoint):
 
 def test_the_model_follows_the_stream_and_an_mru_dropout(endpoint, tmp_path):
     """Issue 19 item 5, real processes over Zenoh: without --model a stream carrying the MRU channel gets
-    the MRU model and one without it the drive-only model, and they say which; when the MRU drops out
-    mid-stream the monitor says so (log, recording event) and continues on the drive-only model after
-    its warm-up (no decision before, the drive in normal mode)."""
+    the MRU model, with the drive-only model beside it deciding until the MRU model is warm, and one
+    without it the drive-only model; they say which. When the MRU drops out mid-stream the monitor says
+    so (log, recording event) and goes on with the drive-only model, which ran beside it: no new
+    warm-up; when it comes back the MRU model starts afresh and the drive-only model decides meanwhile."""
     rrd = tmp_path / "run"
     mon = subprocess.Popen(propvent_cmd("monitor", "--names", "pod1,pod2", "--listen", endpoint, "--rerun", str(rrd),
                                         "--json"), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     common = ("--condition", "12", "--duration", "10", "--connect", endpoint, "--wait-monitor", "60", "--batch", "10")
-    sims = [subprocess.Popen(propvent_cmd("sim", *common, "--thruster", "pod1", "--mru-dropout-at", "3"), cwd=ROOT,
+    sims = [subprocess.Popen(propvent_cmd("sim", *common, "--thruster", "pod1", "--mru-dropout-at", "3",
+                                          "--mru-back-at", "5"), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True),
             subprocess.Popen(propvent_cmd("sim", *common, "--thruster", "pod2", "--no-mru"), cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)]
@@ -332,17 +334,18 @@ def test_the_model_follows_the_stream_and_an_mru_dropout(endpoint, tmp_path):
     assert mon.returncode == 0, err
     s = json.loads(out.strip().splitlines()[-1])["monitor"]["thrusters"]
     assert "pod1: stream" in err and "carries the MRU channel: model models/broad-motion.ubj" in err
-    assert "pod2: stream" in err and "has no MRU channel: drive only: model models/broad.ubj" in err
+    assert "pod2: stream" in err and "has no MRU channel: drive only, model models/broad.ubj" in err
     assert "broad-motion (MRU)" in err or "broad (drive only)" in err          # the status line names them
     p1, p2 = s["pod1"], s["pod2"]
     assert p2["model_chain"] == "drive" and p2["model"].endswith("broad.ubj") and p2["counts"]["mru_dropouts"] == 0
-    assert p1["model_chain"] == "drive" and p1["counts"]["mru_dropouts"] == 1 and p1["counts"]["missing_input"] == 0
-    assert p1["counts"]["samples"] == p2["counts"]["samples"] == 10000
-    assert "pod1: MRU channel lost at seq 3000" in err
-    # warm-ups: pod1 the MRU model's (12.5 s, longer than its 3 s) then the drive model's from the dropout
-    # on; pod2 the drive model's from the start (states of the warm-up: no decision)
+    assert p1["model_chain"] == "mru" and p1["counts"]["mru_dropouts"] == 1 and p1["counts"]["mru_returns"] == 1
+    assert p1["counts"]["missing_input"] == 0 and p1["counts"]["samples"] == p2["counts"]["samples"] == 10000
+    assert "pod1: MRU channel lost at seq 3000" in err and "pod1: MRU channel back at seq 5000" in err
+    assert "on the drive-only model while the MRU model warms up" in err
+    # no decision only in the drive model's warm-up, on both: pod1's drive-only model decided from then
+    # on (the MRU model's 12.5 s never passed), through the dropout and after the MRU came back
     warm = PipelineSettings.from_config(variant="forecast").warmup_seconds
-    assert abs(p1["state_share"]["5"] - (3.0 + warm) / 10) < 0.002, p1["state_share"]
+    assert abs(p1["state_share"]["5"] - warm / 10) < 0.002, p1["state_share"]
     assert abs(p2["state_share"]["5"] - warm / 10) < 0.002, p2["state_share"]
     info = summarize_files(recording_files(rrd))
     for pod in ("pod1", "pod2"):        # the forecaster's h/R beside the simulator's (issue 19 item 3)

@@ -205,6 +205,22 @@ class Models:
         if path.is_file():
             booster, thr, _ = check_trigger(path, settings)
             self.trigger, self.trigger_path = (Classifier(booster), thr), path
+        self.backup: Models | None = None     # the drive-only models beside an MRU feature set (`with_backup`)
+
+    @property
+    def needs_mru(self) -> bool:
+        return "acc_z_stern" in self.settings.inputs
+
+    def with_backup(self) -> "Models":
+        """An MRU feature set with the shipped drive-only models beside it, as the live monitor runs them
+        (monitor/thruster.py `backup`): they decide until the MRU model is warm (chain/detector.py
+        `backed_up`). A drive-only feature set: unchanged."""
+        if self.needs_mru:
+            from ..chain.model_file import load_model
+            from ..core import config
+            name = config.default_model_name(mru=False)
+            self.backup = Models(load_model(name)[1]["pipeline"].get("variant"), name)
+        return self
 
 
 def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duration: float, models: "Models | None" = None,
@@ -239,7 +255,7 @@ def run_closed_loop(strategy_name: str, conditions, sea: str, seed: int, duratio
 def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rate, block, warmup, params,
                      true_level, strategy_cfg, keep_series, progress) -> tuple[list[dict], np.ndarray]:
     """One closed-loop pass: (results per condition, the level series (n, N) of this run)."""
-    from ..chain.detector import Detector, features_block, step_block
+    from ..chain.detector import Detector, backed_up, features_block, step_block
     from ..chain.pipeline import PipelineBank, PipelineSettings
     from ..plant_sim.plant import Plant
     from ..plant_sim.truth import category, label_states
@@ -286,6 +302,13 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
     dets = None if strategy_name == "never" else [
         Detector(strategy_name, settings, clf, trigger, bank, c, strategy_cfg=scfg, plant_params=params)
         for c in range(n)]
+    # the drive-only models beside an MRU feature set, deciding until it is warm (Models.with_backup)
+    backup = models.backup if (models is not None and strategy_name in CLASSIFIER_STRATEGIES) else None
+    if backup is not None and strategy_name == "horizon" and backup.trigger is None:
+        raise ValueError(f"the backup {backup.states_path} has no horizon trigger")
+    dets_b = None if backup is None else [
+        Detector(strategy_name, backup.settings, backup.states, backup.trigger if strategy_name == "horizon" else None,
+                 PipelineBank(backup.settings, n), c, strategy_cfg=scfg, plant_params=params) for c in range(n)]
     applied = ["normal"] * n
     modes = list(applied)
     keys_f = ("lam", "P_m", "shaft_rpm", "T_p", "u", "Q_m") + (("h_over_R", "beta_T") if keep_series else ())
@@ -311,12 +334,18 @@ def _run_closed_loop(strategy_name, conditions, sea, seed, duration, models, rat
                    np.stack([out[c] for c in MRU_FIELDS], axis=2))
             if done < w0:          # --warmup: only the pipelines run (they settle), nothing is decided
                 F = features_block(dets, *blk, classify=False)[0] if bank is not None else None
+                if dets_b is not None:
+                    features_block(dets_b, *blk, classify=False)
             else:
                 # every strategy: update(t, state, features); the state is the classifier's
                 # (identify/predict), the true look-ahead state (oracle), or unused (1)
                 st = [true_state[c][done:done + m] for c in range(n)] if true_state is not None else None
-                F, P, _, block_modes = step_block(dets, out["t_sim"][0].tolist(), *(blk if bank is not None else ()),
-                                                  states=st)
+                ts = out["t_sim"][0].tolist()
+                F, P, block_states, block_modes = step_block(dets, ts, *(blk if bank is not None else ()), states=st)
+                if dets_b is not None:
+                    b = step_block(dets_b, ts, *blk)
+                    block_modes = [backed_up((block_states[c], block_modes[c]), (b.states[c], b.modes[c]))[1]
+                                   for c in range(n)]
                 if P is not None:  # the classifier's most probable state, recorded from the first sample
                     pred[:, done:done + m] = P.argmax(axis=2) + 1
                     if probs is not None:

@@ -71,10 +71,12 @@ def label(strategy: str, variant: str, default_variant: str) -> str:
 
 def evaluate_group(sea, seed, strategies, conditions, duration, variants=("drive",), model=None, trigger_model=None,
                    rate=1000.0, block=10, warmup=DEFAULT_WARMUP, transition_time=None, adverse=None,
-                   progress=None) -> list[dict]:
+                   progress=None, backup=True) -> list[dict]:
     """All strategies on one (sea, seed); `never` first so the oracle starts from its levels. The
     classifier strategies run once per feature set; `model`/`trigger_model` override the first one's.
-    `transition_time` / `adverse` override configs/plant.toml [control] for this run."""
+    `transition_time` / `adverse` override configs/plant.toml [control] for this run. backup: an MRU
+    feature set runs with the shipped drive-only models beside it, as the live monitor does
+    (Models.with_backup)."""
     from ..core import config
     params = config.plant_params()
     if transition_time is not None:
@@ -87,6 +89,8 @@ def evaluate_group(sea, seed, strategies, conditions, duration, variants=("drive
     if any(s in CLASSIFIER_STRATEGIES for s in order):
         for k, v in enumerate(variants):
             models[v] = Models(v, model if k == 0 else None, trigger_model if k == 0 else None)
+            if backup:
+                models[v].with_backup()
     results, level = [], None
     for s in order:
         for v in (variants if s in CLASSIFIER_STRATEGIES else (None,)):
@@ -116,7 +120,7 @@ def _worker(args):
 
 def evaluate(strategies, conditions, seas, seeds, duration, variants=("drive",), model=None, trigger_model=None,
              rate=1000.0, block=10, warmup=DEFAULT_WARMUP, progress=True, jobs=1, transition_time=None,
-             adverse=None) -> list[dict]:
+             adverse=None, backup=True) -> list[dict]:
     """Every (sea, seed, strategy) run over all conditions. With jobs > 1 the (sea, seed) groups run
     in that many worker processes (each single-threaded: ONNX Runtime on one thread)."""
     groups = [(sea, seed) for sea in seas for seed in seeds]
@@ -129,7 +133,7 @@ def evaluate(strategies, conditions, seas, seeds, duration, variants=("drive",),
                                        "[{elapsed}<{remaining}]"))
     common = dict(strategies=strategies, conditions=list(conditions), duration=duration, variants=tuple(variants),
                   model=model, trigger_model=trigger_model, rate=rate, block=block, warmup=warmup,
-                  transition_time=transition_time, adverse=adverse)
+                  transition_time=transition_time, adverse=adverse, backup=backup)
     results = []
     if jobs <= 1 or len(groups) == 1:
         for sea, seed in groups:
@@ -197,7 +201,8 @@ def main(args) -> int:
     sweep = sorted({float(x) for x in args.transition_times.split(",") if x.strip()}) if args.transition_times else []
     run = dict(strategies=strategies, conditions=conditions, seas=seas, seeds=seeds, duration=args.duration,
                variants=variants, model=args.model, trigger_model=args.trigger_model, rate=args.rate,
-               block=args.block, warmup=args.warmup, progress=not args.quiet, jobs=args.jobs)
+               block=args.block, warmup=args.warmup, progress=not args.quiet, jobs=args.jobs,
+               backup=getattr(args, "backup", True))
     adverse0 = str(config.plant_params()["control"].get("adverse", "power"))
     adverse_modes = list(dict.fromkeys(x.strip() for x in getattr(args, "adverse_modes", "").split(",") if x.strip()))
     from ..plant_sim.control import ADVERSE_MODES
@@ -229,6 +234,8 @@ def main(args) -> int:
             "warmup": args.warmup, "rate": args.rate, "block": args.block, "model": models, "variants": list(variants),
             "transition_time": T0, "transition_sweep": sweep, "adverse": adverse0, "adverse_modes": adverse_modes,
             "strategies": strategies, "jobs": args.jobs, "wall_s": wall,
+            "backup": (config.shown(config.model_path(config.default_model_name(mru=False)))
+                       if getattr(args, "backup", True) else None),
             "condition_sim_s_per_wall_s": len(results) * args.duration / wall if wall > 0 else None,
             # wall seconds one run (all conditions at once) takes per simulated second, per sea and strategy
             "cost_s_per_sim_s": {sea: {s: sum(r["wall_s"] for r in results if r["sea"] == sea and r["strategy"] == s)

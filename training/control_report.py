@@ -109,7 +109,9 @@ def render_markdown(summary: dict, meta: dict) -> str:
          f"Conditions `{meta['conditions']}`, seeds {meta['seeds']}, {meta['duration']:g} s per run "
          f"(the first {meta['warmup']:g} s not counted), {meta['rate']:g} Hz, decisions applied at the next "
          f"{meta['block']}-sample block boundary (<= {meta['block'] / meta['rate'] * 1e3:g} ms delay). "
-         f"Model `{meta['model']}`. Wall time {meta['wall_s']:.0f} s.", "",
+         f"Model `{meta['model']}`"
+         + (f"; an MRU feature set with `{meta['backup']}` beside it, deciding until the MRU model is warm (as the "
+            f"live monitor)" if meta.get("backup") else "") + f". Wall time {meta['wall_s']:.0f} s.", "",
          "Counts are summed and continuous metrics averaged over conditions and seeds; lead/lag medians "
          "pooled over events. Definitions: training/control_eval.py docstring (switch = normal->adverse; "
          "ineffective = adverse episode without full ventilation; late = full-ventilation onset with the "

@@ -74,6 +74,7 @@ reports: install
 	$(BIN)/propvent evaluate --tradeoff --broad-root data/broad --out reports/tradeoff --nthread 2
 	$(BIN)/propvent evaluate --table5-models --seas regular --out reports/table5_broad
 	$(BIN)/propvent control-eval --out reports/control_eval_broad_motion --conditions "$$($(BIN)/python -m propvent.training.broad conditions --splits test)" --sea irregular --variants motion_forecast --strategies never,identify,predict,horizon,oracle --duration 240 --no-figures
+	$(BIN)/propvent control-eval --out reports/control_eval_broad_motion_seeds --conditions "$$($(BIN)/python -m propvent.training.broad conditions --splits test)" --sea irregular --variants motion_forecast --strategies never,predict,horizon,oracle --seeds 1001,1002 --duration 240 --no-figures
 	$(BIN)/propvent control-eval --out reports/control_eval_broad --conditions "$$($(BIN)/python -m propvent.training.broad conditions --splits test)" --sea both --variants forecast --strategies never,identify,predict,horizon,oracle --duration 120 --no-figures
 	$(BIN)/propvent control-eval --transition-times 0.25,0.5,1 --out reports
 	$(BIN)/propvent bench-plant --out reports/bench_plant.json

@@ -155,6 +155,7 @@ class Heartbeat:
         `parent` runs); new keys from the pipe; 0 when the pipe closes, 1 when the parent is gone."""
         os.set_blocking(self._r, False)
         pubs, buf, seq, withheld, last, gap = [], b"", 0, 0, 0, 0
+        late_ns, late_logs = int(2 * self.period * 1e9), 0     # an interval beyond 2 periods is logged, timed
         next_t = time.monotonic()
         while True:
             try:
@@ -179,6 +180,10 @@ class Heartbeat:
                 if last and ns - last > gap:
                     gap = ns - last
                     struct.pack_into("q", self.shm, _MAXGAP, gap)
+                if last and ns - last > late_ns and late_logs < 100:    # when this process itself ran late:
+                    late_logs += 1          # set beside a drive's silence fail-safe, it names the sender's side
+                    log.warning("heartbeat sender: %.0f ms between two beats (period %.0f ms): this process ran late%s",
+                                (ns - last) / 1e6, self.period * 1e3, " (further ones are not logged)" if late_logs == 100 else "")
                 last = ns
                 seq += 1
                 hb = wire.heartbeat(self.sid, seq)

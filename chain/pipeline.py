@@ -57,7 +57,7 @@ def build_stages(settings: PipelineSettings, K: int) -> list[Stage]:
         stages += [ft.TorqueLoss(K, s.drive_model), ft.EpisodeClock(K, s.episode["on"], s.episode["off"], s.sample_rate)]
     if s.lags:
         stages.append(ft.Lags(K, s.lags["signals"], s.lags["seconds"], s.sample_rate))
-    if s.heave and "acc_z_stern" in s.inputs:
+    if s.heave and s.needs_mru:
         h = s.heave
         stages += [ft.Submergence(K, h["w0"], h["zeta"], s.sample_rate, s.drive_model["h0"], s.drive_model["R"]),
                    ft.Lags(K, ["h_hat"], sorted(set(h["lags"]) | {h["slope_lag"]}), s.sample_rate),

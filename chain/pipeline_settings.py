@@ -83,6 +83,12 @@ class PipelineSettings:
                    {"on": float(tl["episode_on"]), "off": float(tl["episode_off"])} if tl else None, lags, heave, fc)
 
     @property
+    def needs_mru(self) -> bool:
+        """Whether the features read the motion reference unit (a motion feature set): a stream must
+        carry its channel (the wire's optional `mru`)."""
+        return "acc_z_stern" in self.inputs
+
+    @property
     def warmup_seconds(self) -> float:
         """How long after a stream's first sample (or a gap) the features are valid [s]: the longest
         history a feature looks back over (RMS window, lags, the heave estimate's settling) plus the
@@ -91,7 +97,7 @@ class PipelineSettings:
         longest = self.rms_window
         if self.lags:
             longest = max(longest, max(self.lags["seconds"]))
-        if self.heave and "acc_z_stern" in self.inputs:
+        if self.heave and self.needs_mru:
             longest = max(longest, float(self.heave["settle"]), max(self.heave["lags"]))
         if self.forecast:
             longest = max(longest, float(self.forecast["history"]), float(self.forecast.get("mru_history", 0.0)))

@@ -23,7 +23,7 @@ class Chain:
     def __init__(self, model, strategy: str, capacity: int, trigger_model=None):
         self.booster, self.manifest, self.model_path = load_model(model)    # model None: the shipped drive model
         self.settings = settings_for(self.manifest)
-        self.needs_mru = "acc_z_stern" in self.settings.inputs
+        self.needs_mru = self.settings.needs_mru
         self.trigger_booster = self.threshold = self.trigger_path = None
         if strategy == "horizon":    # the trigger model of the same feature set
             self.trigger_path = trigger_model or shipped_name("horizon", self.settings.variant)

@@ -92,7 +92,7 @@ class Monitor(TruthScoring, ThrusterRecording):
         else:
             booster, self.manifest, self.model_path = load_model(model_path, settings)  # refuses other settings
         self.settings = settings or settings_for(self.manifest)
-        self.needs_mru = "acc_z_stern" in self.settings.inputs     # the motion feature set: a stream must carry it
+        self.needs_mru = self.settings.needs_mru     # the motion feature set: a stream must carry it
         self.strategy_name = strategy
         self.stage_ns = dict.fromkeys(STAGES, 0)
         # the detection loop (chain/detector.py): one per model chain, this thruster's row of its bank
@@ -193,19 +193,20 @@ class Monitor(TruthScoring, ThrusterRecording):
         self._switch_at.clear()
 
     def _use(self, key: str) -> None:
-        """Run the chain `key` ("mru", "drive") from the next sample; the caller resets its filters and
-        strategy (a stream start, or `_mru_dropout`)."""
+        """Run the chain `key` ("mru", "drive") from the next sample, on "mru" with the drive-only detector
+        beside it (`backup`); the caller resets what starts afresh (a stream start: both; `_mru_return`: the
+        MRU one; after `_mru_dropout` the drive-only one goes on as it was)."""
         c = self.chains[key]
         self.chain, self.det = key, self.detectors[key]
         self.manifest, self.model_path, self.settings = c.manifest, c.model_path, c.settings
         self.needs_mru = c.needs_mru
+        self.backup = self.detectors["drive"] if key == "mru" else None   # the drive-only model beside the MRU one
 
     def _choose(self, m: wire.Motor) -> None:
         """A stream starts: the model its samples support; on an MRU stream the drive-only model beside
         it (the caller resets both)."""
         key = "mru" if m.mru is not None else "drive"
         self._use(key)
-        self.backup = self.detectors["drive"] if key == "mru" else None
         if key == "mru":
             log.info("%s: stream %d carries the MRU channel: model %s, and %s until it is warm (%.2f s against "
                      "%.2f s)", self.name, m.sid, config.shown(self.model_path),
@@ -222,7 +223,6 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.counts["mru_dropouts"] += 1
         self.flush_log()
         self._use("drive")
-        self.backup = None
         text = (f"MRU channel lost at seq {m.seq} (stream {m.sid}): continuing on the drive-only model "
                 f"{config.shown(self.model_path)}, which ran beside the MRU model (no new warm-up)")
         log.warning("%s: %s", self.name, text)
@@ -237,7 +237,6 @@ class Monitor(TruthScoring, ThrusterRecording):
         self.flush_log()
         self._use("mru")
         self.det.reset()
-        self.backup = self.detectors["drive"]
         text = (f"MRU channel back at seq {m.seq} (stream {m.sid}): the MRU model {config.shown(self.model_path)} "
                 f"decides again after its {self.settings.warmup_seconds:.2f} s warm-up, the drive-only model meanwhile")
         log.info("%s: %s", self.name, text)

@@ -209,7 +209,7 @@ class Models:
 
     @property
     def needs_mru(self) -> bool:
-        return "acc_z_stern" in self.settings.inputs
+        return self.settings.needs_mru
 
     def with_backup(self) -> "Models":
         """An MRU feature set with the shipped drive-only models beside it, as the live monitor runs them

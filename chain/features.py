@@ -191,6 +191,7 @@ class Lags(Stage):
         outs = [f"{prefix}{s}_lag{lag:g}" for s in signals for lag in lags]
         super().__init__(K, tuple(signals), outs)
         self.steps = [max(1, int(round(lag * rate))) for lag in lags]
+        self._steps = np.array(self.steps, np.int64)
         self.size = max(self.steps)
         self.S = len(self.inputs)
         self.ring = np.zeros((self.K, self.S, self.size))
@@ -229,27 +230,31 @@ class Lags(Stage):
         return tuple(out)
 
     def block(self, rows, *X):
+        """Every lag of a signal in one gather from the flat ring (positions P + j - s of each row,
+        shape (lags, m, n)); lags shorter than the block take their later samples from the block."""
         m, n = X[0].shape
         rl = rows.tolist()
         for i, k in enumerate(rl):
             if not self.started[k]:
                 self._start(k, [x[i, 0] for x in X])
         size = self.size
-        P = np.array([self.pos[k] for k in rl], np.int64)[:, None]
-        R = rows[:, None]
+        P = np.array([self.pos[k] for k in rl], np.int64)
+        at = (P[None, :, None] + (np.arange(n)[None, None, :] - self._steps[:, None, None])) % size
+        flat = at + (rows * (self.S * size))[None, :, None]
+        ring = self.ring.reshape(-1)
         outs = []
         for j, x in enumerate(X):                 # every read before any write
-            for s in self.steps:
-                o = np.empty((m, n))
-                h = min(s, n)                     # the first h samples reach back into the ring
-                o[:, :h] = self.ring[R, j, (P + np.arange(-s, h - s)) % size]
-                o[:, h:] = x[:, :n - h]
-                outs.append(o)
+            o = ring.take(flat + j * size)        # (lags, m, n)
+            for lag, s in enumerate(self.steps):
+                if s < n:                         # its later samples are in the block
+                    o[lag, :, s:] = x[:, :n - s]
+            outs.extend(o)
         w = min(n, size)
-        at = (P + np.arange(n - w, n)) % size
+        at = (P[:, None] + np.arange(n - w, n)) % size
+        R = rows[:, None]
         for j, x in enumerate(X):
             self.ring[R, j, at] = x[:, n - w:]
-        for k, p in zip(rl, ((P[:, 0] + n) % size).tolist()):
+        for k, p in zip(rl, ((P + n) % size).tolist()):
             self.pos[k] = p
         return tuple(outs)
 
@@ -340,6 +345,9 @@ class Forecast(Stage):
         super().__init__(K, tuple(inputs), tuple(forecast_names(horizons)))
         self.W = [list(map(float, w)) for w in fitted["weights"]] if fitted else None
         self.b = [float(x) for x in fitted["bias"]] if fitted else None
+        if fitted:                   # per input (H, 1, 1), and the bias, for the block form
+            self._Wcols = list(np.array(self.W).T[:, :, None, None])
+            self._b = np.array(self.b)[:, None, None]
         if fitted and (len(self.W) != len(self.outputs) or any(len(w) != len(self.inputs) for w in self.W)):
             raise ValueError(f"forecaster weights are {len(self.W)} x {len(self.W[0]) if self.W else 0}, the pipeline "
                              f"needs {len(self.outputs)} horizons x {len(self.inputs)} inputs: retrain the model")
@@ -355,15 +363,14 @@ class Forecast(Stage):
         return tuple(out)
 
     def block(self, rows, *X):
+        """All horizons at once, input by input: acc_H = acc_H + w_Hi x_i in the order of `step`."""
         if self.W is None:
             return tuple(np.zeros_like(X[0]) for _ in self.outputs)
-        out = []
-        for w, b in zip(self.W, self.b):
-            acc = np.full_like(X[0], b)
-            for wi, xi in zip(w, X):
-                acc = acc + wi * xi
-            out.append(acc)
-        return tuple(out)
+        acc = np.empty((len(self.b),) + X[0].shape)
+        acc[:] = self._b
+        for wi, xi in zip(self._Wcols, X):
+            acc += wi * xi
+        return tuple(acc)
 
 
 def forecast_names(horizons) -> list[str]:

@@ -192,7 +192,10 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     booster, manifest, _ = load_model(model)       # checked against, and run with, the model's own feature set
     settings = settings_for(manifest)
     clf = Classifier(booster, backend="compiled")
-    _, i_abc, speed, mode, t_sim, warmup = _plant_features(K, samples, settings=settings)
+    # untimed: the pipeline's warm-up (its windows and the strategy's no-decision time) and 0.5 s more, so
+    # the timed samples are decided (a floor timed inside the warm-up has no strategy in it)
+    lead = int(np.ceil(settings.warmup_seconds * settings.sample_rate)) + 500
+    _, i_abc, speed, mode, t_sim, warmup = _plant_features(K, samples, warmup=lead, settings=settings)
     trigger = None
     if strategy == "horizon":
         trig, thr, _ = check_trigger(shipped_name("horizon", settings.variant), settings)

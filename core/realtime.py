@@ -23,6 +23,25 @@ def die_with_parent() -> None:
         pass
 
 
+def set_niceness(nice: int, pid: int | None = None) -> str | None:
+    """Every thread of process `pid` (default this one) to niceness `nice` (Linux keeps one per thread:
+    /proc/<pid>/task; threads started later inherit their creator's). None when done, else why not (a
+    raised priority needs CAP_SYS_NICE), so the caller can say so and go on at the priority it has."""
+    pid = os.getpid() if pid is None else int(pid)
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        tids = [pid]
+    try:
+        for tid in tids:
+            os.setpriority(os.PRIO_PROCESS, tid, int(nice))
+    except PermissionError:
+        return f"niceness {nice} not permitted (needs CAP_SYS_NICE: root, or a raised `ulimit -e`)"
+    except ProcessLookupError:
+        return f"process {pid} is gone"
+    return None
+
+
 def process_stopped(pid: int) -> bool:
     """True when process `pid` is stopped (SIGSTOP, a debugger: state T or t in /proc/<pid>/stat) or gone."""
     try:

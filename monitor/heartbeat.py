@@ -28,7 +28,7 @@ import threading
 import time
 
 from ..core import net, wire
-from ..core.realtime import die_with_parent, process_stopped
+from ..core.realtime import die_with_parent, process_stopped, set_niceness
 
 log = logging.getLogger("propvent.monitor")
 
@@ -43,8 +43,9 @@ class Heartbeat:
     session. Either way the beats read the same shared state and keys come through a pipe: one loop."""
 
     def __init__(self, sid: int, period_s: float, loop_stall_s: float, capacity: int,
-                 zenoh_config=None, connect=None, retry_s: float = 30.0):
+                 zenoh_config=None, connect=None, retry_s: float = 30.0, nice: int = 0):
         self.sid, self.period, self.stall_ns = sid, float(period_s), int(float(loop_stall_s) * 1e9)
+        self.nice = int(nice)           # the forked sender's niceness ([monitor] heartbeat_nice; 0: normal)
         self.capacity = int(capacity)
         self.zenoh_config, self.connect, self.retry_s = zenoh_config, connect, float(retry_s)
         self.shm = mmap.mmap(-1, _FLAGS + self.capacity)
@@ -141,6 +142,10 @@ class Heartbeat:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if os.getppid() != parent:
             return 1
+        if self.nice:       # before its session's threads start: they inherit it
+            why = set_niceness(self.nice)
+            if why:
+                log.warning("heartbeat sender: %s; it runs at normal priority", why)
         try:                # the monitor's own session says what it waits for, and why it failed
             session = net.open_session(self.zenoh_config, None, self.connect, retry_s=self.retry_s, say=lambda _: None)
         except ConnectionError:

@@ -71,7 +71,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
     # through a router (as deployed): the heartbeat from a process of its own, forked before this one's
     # session exists; listening as a peer: from a thread (monitor/heartbeat.py says why)
     heartbeat = Heartbeat(sid, hb_period, loop_stall, capacity, zenoh_config=a.zenoh_config, connect=a.connect,
-                          retry_s=rt["zenoh"]["connect_retry"])
+                          retry_s=rt["zenoh"]["connect_retry"], nice=int(mcfg["heartbeat_nice"]))
     own_sender = bool(a.connect and not a.listen)
     if own_sender:
         heartbeat.start()

@@ -8,7 +8,10 @@ for `--duration` s, once per variant:
   that keeps the interpreter lock busy the way the monitor's loop does;
 - batched-thread: the product's sender (monitor/heartbeat.py `Heartbeat.start(session)`, the kind
   propvent.core.net.publisher "heartbeat") as a thread beside that main thread, which marks it alive;
-- batched-process: the product's forked sender (`Heartbeat.start()`) beside that main thread.
+- batched-process: the product's forked sender (`Heartbeat.start()`) beside that main thread;
+- batched-process-raised: the same with the whole heartbeat path at niceness RAISED (the sender,
+  `[monitor] heartbeat_nice`; the router and the receiver, every thread), the busy loops and the main
+  thread at normal priority: what raised priority buys where it is permitted (CAP_SYS_NICE).
 
 Prints, per variant and key, heartbeats received of sent and gaps longer than `heartbeat_timeout`
 (the drive's fallback), and the longest gap; --json FILE writes them. Timing on a shared machine is
@@ -27,9 +30,11 @@ import numpy as np
 import zenoh
 
 from propvent.core import config, net, wire
+from propvent.core.realtime import set_niceness
 from propvent.monitor.heartbeat import Heartbeat
 
-VARIANTS = ("express-thread", "batched-thread", "batched-process")
+VARIANTS = ("express-thread", "batched-thread", "batched-process", "batched-process-raised")
+RAISED = -10       # niceness of the raised variant's heartbeat path
 
 
 def _busy(end: float, mark=None) -> None:
@@ -68,9 +73,12 @@ def _send(ep: str, variant: str, k: int, period: float, loop_stall: float, durat
         s.close()
         return
     # the product's sender (monitor/heartbeat.py), forked before this process's session as the monitor does it
-    hb = Heartbeat(wire.new_id(), period, loop_stall, k, connect=ep)
+    raised = variant.endswith("-raised")
+    if raised:              # started from the raised receiver: this process's loop back to normal, the sender alone raised
+        set_niceness(0)
+    hb = Heartbeat(wire.new_id(), period, loop_stall, k, connect=ep, nice=RAISED if raised else 0)
     s = None
-    if variant == "batched-process":
+    if variant.startswith("batched-process"):
         hb.start()
     else:
         s = net.open_session(connect=ep)
@@ -108,6 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--load", type=int, default=2, help="busy loops beside (default 2)")
     ap.add_argument("--thrusters", type=int, default=4, help="heartbeat keys (default 4)")
     ap.add_argument("--json", default=None, metavar="FILE", help="also write the figures here")
+    ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {', '.join(VARIANTS)} (default all)")
     ap.add_argument("--role", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--ep", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--variant", default=None, help=argparse.SUPPRESS)
@@ -124,15 +133,25 @@ def main(argv=None) -> int:
     if a.role == "send":
         _send(a.ep, a.variant, a.thrusters, period, float(rt["monitor"]["loop_stall"]), a.duration)
         return 0
+    variants = [v.strip() for v in a.variants.split(",") if v.strip()]
+    if not variants or any(v not in VARIANTS for v in variants):
+        ap.error(f"--variants: some of {', '.join(VARIANTS)}")
     ep = net.check_loopback(f"tcp/127.0.0.1:{net.free_port()}")
-    total = len(VARIANTS) * (a.duration + 4) + 10
+    total = len(variants) * (a.duration + 4) + 10
     procs = [subprocess.Popen(me + ["--role", "router", "--ep", ep, "--duration", str(total)])]
     results = {"command": " ".join(["python -m propvent.bench_heartbeat"] + (argv if argv is not None else sys.argv[1:])),
                "load_average_before": list(os.getloadavg()), "variants": {}}
     try:
         time.sleep(1.5)
         procs += [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.load)]
-        for v in VARIANTS:
+        for v in variants:
+            raised = v.endswith("-raised")
+            if raised:          # the router's and this receiver's threads; the sender raises itself
+                why = set_niceness(RAISED, procs[0].pid) or set_niceness(RAISED)
+                if why:
+                    print(f"{v}: skipped: {why}", flush=True)
+                    results["variants"][v] = {"skipped": why}
+                    continue
             out: dict = {}
             rx = threading.Thread(target=lambda: out.update(_receive(ep, a.duration + 2.5, timeout)))
             rx.start()
@@ -140,6 +159,9 @@ def main(argv=None) -> int:
             subprocess.run(me + ["--role", "send", "--ep", ep, "--variant", v, "--thrusters", str(a.thrusters),
                                  "--duration", str(a.duration)], check=True)
             rx.join()
+            if raised:
+                set_niceness(0, procs[0].pid)
+                set_niceness(0)
             sent = int(a.duration / period)
             results["variants"][v] = {"sent_per_key": sent, "keys": out}
             print(f"{v:16s} " + "  ".join(f"{key.split('/')[-1]} {r['received']}/{sent} "

@@ -70,3 +70,32 @@ def test_command_counter_going_back_is_an_alarm_and_no_counter_locks_out():
 def test_token_sid():
     assert token_sid(TOK + "42") == 42
     assert token_sid(TOK + "x") is None and token_sid(TOK + "0") is None and token_sid(TOK + "9" * 30) is None
+
+
+def test_set_niceness_sets_every_thread_and_says_when_not_permitted():
+    """core/realtime.py set_niceness ([monitor] heartbeat_nice): every thread of a process; a lower
+    priority is always permitted, a raised one only with CAP_SYS_NICE, and then it says why not."""
+    import os
+    import subprocess
+    import sys
+    import time
+    from propvent.core.realtime import set_niceness
+    code = "import threading, time; [threading.Thread(target=time.sleep, args=(30,), daemon=True).start() for _ in range(2)]; time.sleep(30)"
+    p = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        for _ in range(100):
+            if len(os.listdir(f"/proc/{p.pid}/task")) >= 3:
+                break
+            time.sleep(0.02)
+        assert set_niceness(4, p.pid) is None
+        tids = [int(t) for t in os.listdir(f"/proc/{p.pid}/task")]
+        assert len(tids) >= 3 and {os.getpriority(os.PRIO_PROCESS, t) for t in tids} == {4}
+        why = set_niceness(-1, p.pid)
+        if why is None:                            # permitted here (root): raised
+            assert os.getpriority(os.PRIO_PROCESS, p.pid) == -1
+        else:
+            assert "CAP_SYS_NICE" in why
+    finally:
+        p.kill()
+        p.wait()
+    assert "gone" in set_niceness(1, p.pid)       # a reaped process: said, no crash

@@ -4,6 +4,7 @@ freezes and restarts are outages.py's."""
 from __future__ import annotations
 
 import json
+import os
 import random
 import signal
 import subprocess
@@ -345,7 +346,8 @@ class Drill(Outages):
 
     def run(self) -> dict:
         for _ in range(int(getattr(self.a, "load", 0) or 0)):     # a defined loaded host: N busy loops
-            self.loaders.append(subprocess.Popen([sys.executable, "-c", "while True: pass"]))
+            self.loaders.append(subprocess.Popen([sys.executable, "-c", "while True: pass"],    # at normal priority
+                                                 preexec_fn=lambda: os.setpriority(os.PRIO_PROCESS, 0, 0)))   # under `nice -n -10 propvent drill` too
         self._start("router")
         time.sleep(1.0)
         self.session_obs = net.open_session(self.creds["observer"], connect=self.ep)

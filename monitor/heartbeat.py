@@ -32,6 +32,24 @@ from ..core.realtime import die_with_parent, process_stopped, set_niceness
 
 log = logging.getLogger("propvent.monitor")
 
+def gc_pauses_logged(longer_than_s: float, limit: int = 100) -> None:
+    """Log this process's garbage collections longer than `longer_than_s` (at most `limit`), with their
+    generation: the forked sender inherits the monitor's heap (~10^5 tracked objects), which a full
+    collection walks, so a late beat can be told from a scheduler's delay by its log."""
+    import gc
+    start, logged = [0], [0]
+
+    def note(phase, info):
+        if phase == "start":
+            start[0] = time.perf_counter_ns()
+            return
+        took = (time.perf_counter_ns() - start[0]) / 1e9
+        if took > longer_than_s and logged[0] < limit:
+            logged[0] += 1
+            log.warning("heartbeat sender: a garbage collection (generation %d) took %.0f ms", info["generation"], took * 1e3)
+    gc.callbacks.append(note)
+
+
 # shared memory: loop mark (ns), beats withheld, the longest interval between two beats sent (ns), one byte per thruster
 _LOOP, _WITHHELD, _MAXGAP, _FLAGS = 0, 8, 16, 24
 
@@ -146,6 +164,7 @@ class Heartbeat:
             why = set_niceness(self.nice)
             if why:
                 log.warning("heartbeat sender: %s; it runs at normal priority", why)
+        gc_pauses_logged(self.period / 4)
         try:                # the monitor's own session says what it waits for, and why it failed
             session = net.open_session(self.zenoh_config, None, self.connect, retry_s=self.retry_s, say=lambda _: None)
         except ConnectionError:

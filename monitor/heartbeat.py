@@ -19,6 +19,7 @@ One loop (`Heartbeat._beat`), run in one of two places:
 """
 from __future__ import annotations
 
+import gc
 import logging
 import mmap
 import os
@@ -32,11 +33,11 @@ from ..core.realtime import die_with_parent, process_stopped, set_niceness
 
 log = logging.getLogger("propvent.monitor")
 
+
 def gc_pauses_logged(longer_than_s: float, limit: int = 100) -> None:
     """Log this process's garbage collections longer than `longer_than_s` (at most `limit`), with their
     generation: the forked sender inherits the monitor's heap (~10^5 tracked objects), which a full
     collection walks, so a late beat can be told from a scheduler's delay by its log."""
-    import gc
     start, logged = [0], [0]
 
     def note(phase, info):

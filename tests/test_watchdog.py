@@ -99,3 +99,17 @@ def test_set_niceness_sets_every_thread_and_says_when_not_permitted():
         p.kill()
         p.wait()
     assert "gone" in set_niceness(1, p.pid)       # a reaped process: said, no crash
+
+
+def test_heartbeat_sender_logs_its_long_garbage_collections():
+    """monitor/heartbeat.py gc_pauses_logged (installed in the forked sender): a collection longer than the
+    limit is logged with its generation; run in a child, as the sender is, so this process's collector
+    keeps no callback."""
+    import subprocess
+    import sys
+    code = ("import gc, logging; logging.basicConfig(); from propvent.monitor.heartbeat import gc_pauses_logged; "
+            "x = [[i] for i in range(200000)]; gc_pauses_logged(0.0, limit=1); gc.collect(); gc.collect()")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "garbage collection (generation 2)" in ln]
+    assert len(lines) == 1          # limit 1: the second collection is not logged

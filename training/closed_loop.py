@@ -216,10 +216,10 @@ class Models:
         (monitor/thruster.py `backup`): they decide until the MRU model is warm (chain/detector.py
         `backed_up`). A drive-only feature set: unchanged."""
         if self.needs_mru:
-            from ..chain.model_file import load_model
+            from ..chain.model_file import load_manifest
             from ..core import config
-            name = config.default_model_name(mru=False)
-            self.backup = Models(load_model(name)[1]["pipeline"].get("variant"), name)
+            name = config.default_model_name(mru=False)         # its variant from the manifest; Models reads the model
+            self.backup = Models(load_manifest(name)[1]["pipeline"].get("variant"), name)
         return self
 
 

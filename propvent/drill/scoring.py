@@ -19,8 +19,9 @@ def score(d, segs, verified) -> dict:
         for _, pid, mb in v:
             by_pid.setdefault(pid, []).append(mb)
         growth[r] = max((x[-1] - x[0] for x in by_pid.values() if len(x) > 1), default=None)
+    nice = os.getpriority(os.PRIO_PROCESS, 0)    # the drill's processes' (the busy loops run at 0 whatever it is)
     res = {
-        "command": (f"nice -n {nice} " if (nice := os.getpriority(os.PRIO_PROCESS, 0)) else "")
+        "command": (f"nice -n {nice} " if nice else "")
                    + f"propvent drill --duration {d.a.duration:g} --thrusters {d.a.thrusters}"
                    + (f" --load {len(d.loaders)}" if d.loaders else "")
                    + (f" --batch {d.a.batch}" if getattr(d.a, "batch", 1) != 1 else ""),
@@ -47,7 +48,7 @@ def score(d, segs, verified) -> dict:
         "segments": len(segs), "segments_verified": verified, "notes": d.notes,
         "insider": insider(d.impostor_rounds, d.lie_rounds, d.flood_rounds),
         "load": len(d.loaders),
-        "niceness": nice,         # the drill's processes' (the busy loops run at 0 whatever it is)
+        "niceness": nice,
         "plant_failsafes_outside_faults": sum(s.get("failsafes", 0) for s in d.sim_final) - d.fault_failsafes,
         "plant_stalled_passes": sum(s.get("stalled_passes", 0) for s in d.sim_final),
         "silence_beats": [sum(s.get(f"silence_beats_{x}", 0) for s in d.sim_final) for x in ("came", "lost")],

@@ -318,7 +318,8 @@ def input_cost(model, n=3000, record=True) -> dict:
     from propvent.monitor.thruster import Monitor
     from propvent.monitor.recording import Recorder
     from propvent.drill.attacks import hostile
-    rec = Recorder(Path(tempfile.mkdtemp()) / "cost.rrd", segment_s=60.0) if record else None
+    work = Path(tempfile.mkdtemp(prefix="propvent-bench-"))
+    rec = Recorder(work / "cost.rrd", segment_s=60.0) if record else None
     mon = Monitor(config.model_path(model), "predict", recorder=rec, publish_state=lambda b: None,
                   publish_cmd=lambda b: None)
     rng = np.random.default_rng(0)
@@ -344,6 +345,7 @@ def input_cost(model, n=3000, record=True) -> dict:
     if rec is not None:
         mon.flush_log()
         rec.close()
+    shutil.rmtree(work, ignore_errors=True)
     bad = {k: float(np.mean(v)) / 1e3 for k, v in by_cat.items()}
     return {"good_us_per_message": good_us, "bad_us_per_message": bad,
             "bad_mean_us": float(np.mean([x for v in by_cat.values() for x in v])) / 1e3, "recorder": record}

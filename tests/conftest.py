@@ -19,8 +19,10 @@ def propvent_cmd(*args):
     return [sys.executable, "-m", "propvent.cli", *args]
 
 
-def run_propvent(*args, timeout=120, check=True):
-    r = subprocess.run(propvent_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+def run_propvent(*args, timeout=120, check=True, env=None):
+    """env: variables set for the command on top of this process's."""
+    r = subprocess.run(propvent_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                       env=None if env is None else {**os.environ, **env})
     if check and r.returncode != 0:
         raise AssertionError(f"propvent {' '.join(args)} failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
     return r

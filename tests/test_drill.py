@@ -6,9 +6,11 @@ from conftest import run_propvent
 
 
 def test_short_drill_meets_its_targets(tmp_path, small_model):
-    out = tmp_path / "drill"
+    out, tmp = tmp_path / "drill", tmp_path / "tmp"
+    tmp.mkdir()
     r = run_propvent("drill", "--duration", "60", "--thrusters", "2", "--model", str(small_model), "--out", str(out),
-                     timeout=400)
+                     timeout=400, env={"TMPDIR": str(tmp)})
+    assert list(tmp.glob("propvent-drill-*")) == []      # its credentials and recording do not outlive it
     res = json.loads((out / "drill.json").read_text())
     print((out / "drill.md").read_text())
     assert res["crashes"] == [], res["crashes"]

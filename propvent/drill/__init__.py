@@ -23,6 +23,7 @@ targets), report.py (drill.md); the router is `propvent router` (propvent/router
 from __future__ import annotations
 
 import json
+import shutil
 
 from propvent.drill.attacks import FORGED_SEQ, forged_commands, hostile, invalid_commands
 from propvent.drill.orchestration import Drill
@@ -39,6 +40,9 @@ def main(a) -> int:
         for p in list(drill.procs.values()) + drill.loaders:
             if p.poll() is None:
                 p.kill()
+                p.wait()
+        # its throw-away credentials and recording (~2 GB for 10 min), verified by now: gone, as the demo's
+        shutil.rmtree(drill.work, ignore_errors=True)
     (drill.out / "drill.json").write_text(json.dumps(res, indent=1))
     md = markdown(res)
     (drill.out / "drill.md").write_text(md)

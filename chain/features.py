@@ -179,13 +179,17 @@ class EpisodeClock(Stage):
         return T, D
 
 
+GATHER_FROM = 24      # Lags.step: more outputs than this are read in one numpy gather (measured on this VM:
+                      # 9 outputs 2.5 us by single reads against 4.2 gathered; 80 outputs 7.6 against 4.4)
+
+
 class Lags(Stage):
     """(x1, x2, ...) -> each signal `lag` seconds ago, for every lag (signal-major order). Before a
     stream has lasted that long, its first value (the history starts full of it).
 
     The history is one ring per thruster and signal in a numpy array (K, signals, size); `step` reads
-    and writes it through a memoryview (Python floats, no numpy scalars), `block` by fancy indexing, so
-    a block costs O(n x lags) whatever the length of the history."""
+    every lag in one gather (a few: one read each; Python floats out, no numpy scalars), `block` by
+    fancy indexing, so a block costs O(n x lags) whatever the length of the history."""
 
     def __init__(self, K: int, signals, lags, rate: float, prefix: str = ""):
         outs = [f"{prefix}{s}_lag{lag:g}" for s in signals for lag in lags]
@@ -195,18 +199,23 @@ class Lags(Stage):
         self.size = max(self.steps)
         self.S = len(self.inputs)
         self.ring = np.zeros((self.K, self.S, self.size))
-        self._mv = memoryview(self.ring.reshape(-1))
+        self._flat = self.ring.reshape(-1)                       # views of it: the same memory
+        self._mv = memoryview(self._flat)                        # (a memoryview reads Python floats)
+        self._gather = len(self.outputs) > GATHER_FROM          # step: one gather, or a read per lag
+        self._back = -self._steps[None, :]                       # (1, lags)
+        self._offsets = (np.arange(self.S) * self.size)[:, None]  # (signals, 1): each signal's ring in a thruster's
         self.pos = [0] * self.K            # per thruster: where the next value goes (the oldest one is there)
         self.started = [False] * self.K
 
-    def __getstate__(self):                # a memoryview does not pickle or copy: rebuilt from the ring
-        d = dict(self.__dict__)
-        del d["_mv"]
+    def __getstate__(self):                # the flat view would pickle or copy as a second array
+        d = dict(self.__dict__)            # (a memoryview not at all): rebuilt from the ring
+        del d["_flat"], d["_mv"]
         return d
 
     def __setstate__(self, d):
         self.__dict__.update(d)
-        self._mv = memoryview(self.ring.reshape(-1))
+        self._flat = self.ring.reshape(-1)
+        self._mv = memoryview(self._flat)
 
     def reset(self, k):
         self.started[k] = False
@@ -219,15 +228,20 @@ class Lags(Stage):
     def step(self, k, *x):
         if not self.started[k]:
             self._start(k, x)
-        mv, size, p = self._mv, self.size, self.pos[k]
-        out = []
+        size, p = self.size, self.pos[k]
         base = k * self.S * size
-        for v in x:
-            out += [mv[base + (p - s) % size] for s in self.steps]   # p - 1 is the previous sample: lag of 1 sample
-            mv[base + p] = v
-            base += size
+        flat = self._flat
+        if self._gather:     # every lag of every signal in one numpy gather (p - 1 is the previous sample)
+            out = flat.take((self._back + p) % size + (self._offsets + base)).ravel().tolist()
+            flat[base + p:base + self.S * size:size] = x      # this sample into each oldest slot
+        else:                # a few: one read each is cheaper than the gather's fixed cost
+            mv, out = self._mv, []
+            for v in x:
+                out += [mv[base + (p - s) % size] for s in self.steps]
+                mv[base + p] = v
+                base += size
         self.pos[k] = (p + 1) % size
-        return tuple(out)
+        return out           # a list: the bank's update unpacks it like a tuple
 
     def block(self, rows, *X):
         """Every lag of a signal in one gather from the flat ring (positions P + j - s of each row,
@@ -339,7 +353,7 @@ class Forecast(Stage):
     the wave-band content forecast a wave record over a period ahead; docs/sources.md). The weights are
     fitted offline by ridge regression (training/broad.py fit_forecaster) and travel in the model's
     manifest (PipelineSettings.forecaster); without them (while fitting) the outputs are 0. The sum runs
-    in input order in both paths, so step and block give the same bits."""
+    in input order, left to right, in both paths, so step and block give the same bits."""
 
     def __init__(self, K: int, inputs, horizons, fitted: dict | None):
         super().__init__(K, tuple(inputs), tuple(forecast_names(horizons)))
@@ -348,6 +362,13 @@ class Forecast(Stage):
         if fitted:                   # per input (H, 1, 1), and the bias, for the block form
             self._Wcols = list(np.array(self.W).T[:, :, None, None])
             self._b = np.array(self.b)[:, None, None]
+            # the step form: row H is [b_H, w_H1 x_1, w_H2 x_2, ...] and its running sum (np.add.accumulate
+            # adds strictly left to right: each partial sum is an output), so the last column is the sum of
+            # `block` bit for bit; buffers of this stage, which, like the bank, one thread runs
+            self._Wn = np.array(self.W)
+            self._terms = np.empty((len(self.b), len(self.inputs) + 1))
+            self._terms[:, 0] = self.b
+            self._sums = np.empty_like(self._terms)
         if fitted and (len(self.W) != len(self.outputs) or any(len(w) != len(self.inputs) for w in self.W)):
             raise ValueError(f"forecaster weights are {len(self.W)} x {len(self.W[0]) if self.W else 0}, the pipeline "
                              f"needs {len(self.outputs)} horizons x {len(self.inputs)} inputs: retrain the model")
@@ -355,12 +376,9 @@ class Forecast(Stage):
     def step(self, k, *x):
         if self.W is None:
             return (0.0,) * len(self.outputs)
-        out = []
-        for w, acc in zip(self.W, self.b):
-            for wi, xi in zip(w, x):
-                acc = acc + wi * xi
-            out.append(acc)
-        return tuple(out)
+        np.multiply(self._Wn, x, out=self._terms[:, 1:])
+        np.add.accumulate(self._terms, axis=1, out=self._sums)
+        return self._sums[:, -1].tolist()
 
     def block(self, rows, *X):
         """All horizons at once, input by input: acc_H = acc_H + w_Hi x_i in the order of `step`."""

@@ -49,6 +49,7 @@ MAX_ACC = float(_W["max_abs_acceleration"])   # m/s^2, MRU vertical acceleration
 MAX_RATE = float(_W["max_abs_pitch_rate"])    # rad/s, MRU pitch rate
 TRUTH_FIELDS = ("h_over_R", "beta_T", "beta_Q", "Q_m", "Q_p", "T_p", "shaft_rpm", "zeta_p", "lam")
 _ONE = struct.Struct("<4d")
+_ONE_MRU = struct.Struct("<2d")
 _INF = math.inf
 
 
@@ -289,6 +290,13 @@ def _decode_mru(obj: dict, n: int):
         return None
     if type(m) is not bytes or len(m) != n * NMRU * 8:
         raise WireError(f"field 'mru' must be n * 16 = {n * NMRU * 8} bytes")
+    if n == 1:                                        # the short path, as the sample's
+        acc, rate = r = _ONE_MRU.unpack(m)
+        if not (-MAX_ACC <= acc <= MAX_ACC and -MAX_RATE <= rate <= MAX_RATE):
+            if not all(math.isfinite(v) for v in r):
+                raise WireError("non-finite MRU value", "nan")
+            raise WireError(f"MRU value beyond +-{MAX_ACC:g} m/s^2 / +-{MAX_RATE:g} rad/s", "out_of_range")
+        return [list(r)]
     arr = np.frombuffer(m, "<f8").reshape(n, NMRU)
     acc, rate = np.abs(arr).max(axis=0).tolist()      # one pass; NaN propagates and fails both comparisons
     if not (acc <= MAX_ACC and rate <= MAX_RATE):

@@ -21,6 +21,8 @@ def features_of(mons: list, msgs: list) -> list:
     their thrusters) and its classifier as one matrix; a lone one-sample message takes the per-sample
     path. -> per message [primary (FS, RMS, PS), backup's or None], in order. A block's time is shared out
     equally among its detectors."""
+    if len(msgs) == 1 and msgs[0].n == 1 and mons[0].backup is None:     # the latency-critical case, directly
+        return [[one_sample(mons[0].det, msgs[0]), None]]
     jobs = [(i, 0, mon.det) for i, mon in enumerate(mons)]
     jobs += [(i, 1, mon.backup) for i, mon in enumerate(mons) if mon.backup is not None]
     out = [[None, None] for _ in msgs]

@@ -124,16 +124,20 @@ def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple
     return out
 
 
-def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: int = 1000) -> dict:
-    """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying."""
+def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000) -> dict:
+    """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying; the
+    pipeline's warm-up (and 0.5 s) runs untimed first, so the timed samples are decided."""
     from propvent.monitor.thruster import Monitor
     from propvent.core import wire
 
     mon = Monitor(model, "predict", publish_state=lambda b: None, publish_cmd=lambda b: None)
+    warmup = int(np.ceil(mon.settings.warmup_seconds * 1000)) + 500
     mon.classifier = Classifier(mon.classifier._booster, backend=backend)
     rng = np.random.default_rng(0)
+    mru = mon.needs_mru            # an MRU model's stream carries the motion channels (else it is refused)
     payloads = [wire.encode_motor(1, i, i * 1_000_000, 1_000_000, i / 1000.0, "normal",
-                                  np.array([[*rng.normal(0.0, 500.0, 3), 120.0 + rng.normal()]]))
+                                  np.array([[*rng.normal(0.0, 500.0, 3), 120.0 + rng.normal()]]),
+                                  np.array([[rng.normal(0.0, 0.5), rng.normal(0.0, 0.02)]]) if mru else None)
                 for i in range(n + warmup)]
     for b in payloads[:warmup]:
         mon.process(b)

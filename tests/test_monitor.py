@@ -70,6 +70,29 @@ def test_bad_input_is_counted_and_never_commands(small_model):
     assert all(np.isfinite(mon.bank.update(mon.row, [1.0, 2.0, -3.0], 55.0, "normal")))   # the filters were not poisoned
 
 
+@pytest.mark.parametrize("n", [1, 3])
+def test_bad_mru_fields_are_refused_alike_on_both_decode_paths(n):
+    """The MRU channels of one sample (struct, plain comparisons) and of a batch (numpy) are checked by
+    the same rules: the wrong length, NaN, infinity and values beyond the bounds are WireErrors of the
+    same kind; a good field comes back as n rows of Python floats."""
+    x = np.tile([1.0, 2.0, -3.0, 55.0], (n, 1))
+
+    def dec(mru):
+        return wire.decode_motor(wire.pack(motor(0, x=x, n=n, mru=np.asarray(mru, "<f8").tobytes())))
+    good = np.tile([0.5, -0.01], (n, 1))
+    got = dec(good).mru
+    assert got == good.tolist() and all(type(v) is float for row in got for v in row)
+    for bad, kind in (([float("nan"), 0.0], "nan"), ([0.0, float("-inf")], "nan"),
+                      ([wire.MAX_ACC * 1.01, 0.0], "out_of_range"), ([0.0, -wire.MAX_RATE * 1.01], "out_of_range")):
+        rows = good.copy()
+        rows[-1] = bad
+        with pytest.raises(wire.WireError) as e:
+            dec(rows)
+        assert e.value.kind == kind, (bad, e.value)
+    with pytest.raises(wire.WireError, match="mru"):
+        dec(good[:, :1])                                   # n * 8 bytes, not n * 16
+
+
 def test_poisoned_sequence_numbers_change_nothing(small_model):
     """Item 1 and 2: 2^63, -2^62, replays and far jumps are counted, never reset anything, never change
     "lost", and the real stream goes on being accepted and answered."""

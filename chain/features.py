@@ -179,17 +179,13 @@ class EpisodeClock(Stage):
         return T, D
 
 
-GATHER_FROM = 24      # Lags.step: more outputs than this are read in one numpy gather (measured on this VM:
-                      # 9 outputs 2.5 us by single reads against 4.2 gathered; 80 outputs 7.6 against 4.4)
-
-
 class Lags(Stage):
     """(x1, x2, ...) -> each signal `lag` seconds ago, for every lag (signal-major order). Before a
     stream has lasted that long, its first value (the history starts full of it).
 
     The history is one ring per thruster and signal in a numpy array (K, signals, size); `step` reads
-    every lag in one gather (a few: one read each; Python floats out, no numpy scalars), `block` by
-    fancy indexing, so a block costs O(n x lags) whatever the length of the history."""
+    it through a memoryview (Python floats, no numpy scalars), `gather_into` in one numpy gather,
+    `block` by fancy indexing, so a block costs O(n x lags) whatever the length of the history."""
 
     def __init__(self, K: int, signals, lags, rate: float, prefix: str = ""):
         outs = [f"{prefix}{s}_lag{lag:g}" for s in signals for lag in lags]
@@ -201,9 +197,9 @@ class Lags(Stage):
         self.ring = np.zeros((self.K, self.S, self.size))
         self._flat = self.ring.reshape(-1)                       # views of it: the same memory
         self._mv = memoryview(self._flat)                        # (a memoryview reads Python floats)
-        self._gather = len(self.outputs) > GATHER_FROM          # step: one gather, or a read per lag
-        self._back = -self._steps[None, :]                       # (1, lags)
-        self._offsets = (np.arange(self.S) * self.size)[:, None]  # (signals, 1): each signal's ring in a thruster's
+        # a gather's positions, signal-major like the outputs: -lag, and each signal's ring in a thruster's
+        self._back = np.tile(-self._steps, self.S)
+        self._offsets = np.repeat(np.arange(self.S) * self.size, len(self.steps))
         self.pos = [0] * self.K            # per thruster: where the next value goes (the oldest one is there)
         self.started = [False] * self.K
 
@@ -228,20 +224,27 @@ class Lags(Stage):
     def step(self, k, *x):
         if not self.started[k]:
             self._start(k, x)
+        mv, size, p = self._mv, self.size, self.pos[k]
+        out = []
+        base = k * self.S * size
+        for v in x:
+            out += [mv[base + (p - s) % size] for s in self.steps]   # p - 1 is the previous sample: lag of 1 sample
+            mv[base + p] = v
+            base += size
+        self.pos[k] = (p + 1) % size
+        return tuple(out)
+
+    def gather_into(self, k, x, out: np.ndarray) -> None:
+        """`step` with the lags written into `out` (a float64 array of len(outputs)) by one numpy gather
+        instead of returned as floats: for many lags (the forecaster's 80: 3.5 us against 7.6 us)."""
+        if not self.started[k]:
+            self._start(k, x)
         size, p = self.size, self.pos[k]
         base = k * self.S * size
         flat = self._flat
-        if self._gather:     # every lag of every signal in one numpy gather (p - 1 is the previous sample)
-            out = flat.take((self._back + p) % size + (self._offsets + base)).ravel().tolist()
-            flat[base + p:base + self.S * size:size] = x      # this sample into each oldest slot
-        else:                # a few: one read each is cheaper than the gather's fixed cost
-            mv, out = self._mv, []
-            for v in x:
-                out += [mv[base + (p - s) % size] for s in self.steps]
-                mv[base + p] = v
-                base += size
+        flat.take((self._back + p) % size + (self._offsets + base), out=out)
+        flat[base + p:base + self.S * size:size] = x       # this sample into each signal's oldest slot
         self.pos[k] = (p + 1) % size
-        return out           # a list: the bank's update unpacks it like a tuple
 
     def block(self, rows, *X):
         """Every lag of a signal in one gather from the flat ring (positions P + j - s of each row,
@@ -347,18 +350,33 @@ class Submergence(Stage):
 
 
 class Forecast(Stage):
-    """(x_1 .. x_m) -> the propeller's submergence ratio h/R now and at each horizon ahead, a multi-input
-    autoregressive model: h/R(t + H) ~ b_H + sum_i w_Hi x_i(t), where the x_i are the drive's (and the
-    MRU's) signals and their causal lags over the last few seconds (Fusco & Ringwood 2010: AR models of
-    the wave-band content forecast a wave record over a period ahead; docs/sources.md). The weights are
-    fitted offline by ridge regression (training/broad.py fit_forecaster) and travel in the model's
-    manifest (PipelineSettings.forecaster); without them (while fitting) the outputs are 0. The sum runs
-    in input order, left to right, in both paths, so step and block give the same bits."""
+    """(the drive's and the MRU's signals now) -> the propeller's submergence ratio h/R now and at each
+    horizon ahead, a multi-input autoregressive model: h/R(t + H) ~ b_H + sum_i w_Hi x_i(t), where the
+    x_i are those signals now and their causal lags over the last few seconds (`forecast_inputs`; Fusco &
+    Ringwood 2010: AR models of the wave-band content forecast a wave record over a period ahead;
+    docs/sources.md). The lags come from the stage's own history, a `Lags` per lag set, so the ~150
+    inputs never pass through the bank one by one. The weights are fitted offline by ridge regression
+    (training/broad.py fit_forecaster, on `inputs_block`) and travel in the model's manifest
+    (PipelineSettings.forecaster); without them (while fitting) the outputs are 0. The sum runs in input
+    order, left to right, in both paths, so step and block give the same bits."""
 
-    def __init__(self, K: int, inputs, horizons, fitted: dict | None):
-        super().__init__(K, tuple(inputs), tuple(forecast_names(horizons)))
+    def __init__(self, K: int, lag_sets, horizons, fitted: dict | None, rate: float):
+        lag_sets = [(list(sig), list(lags)) for sig, lags in lag_sets]
+        super().__init__(K, tuple(s for sig, _ in lag_sets for s in sig), tuple(forecast_names(horizons)))
+        self.history = [Lags(K, sig, lags, rate, prefix="fc_") for sig, lags in lag_sets]
+        self.input_names = [n for h in self.history for n in list(h.inputs) + list(h.outputs)]
+        n_in = len(self.input_names)
+        # the step form's input vector: per lag set its signals now, then their lags (forecast_inputs order)
+        self._x = np.empty(n_in)
+        self._views, at = [], 0
+        for h in self.history:
+            self._views.append((at, at + h.S, self._x[at + h.S:at + h.S + len(h.outputs)]))
+            at += h.S + len(h.outputs)
         self.W = [list(map(float, w)) for w in fitted["weights"]] if fitted else None
         self.b = [float(x) for x in fitted["bias"]] if fitted else None
+        if fitted and (len(self.W) != len(self.outputs) or any(len(w) != n_in for w in self.W)):
+            raise ValueError(f"forecaster weights are {len(self.W)} x {len(self.W[0]) if self.W else 0}, the pipeline "
+                             f"needs {len(self.outputs)} horizons x {n_in} inputs: retrain the model")
         if fitted:                   # per input (H, 1, 1), and the bias, for the block form
             self._Wcols = list(np.array(self.W).T[:, :, None, None])
             self._b = np.array(self.b)[:, None, None]
@@ -366,27 +384,46 @@ class Forecast(Stage):
             # adds strictly left to right: each partial sum is an output), so the last column is the sum of
             # `block` bit for bit; buffers of this stage, which, like the bank, one thread runs
             self._Wn = np.array(self.W)
-            self._terms = np.empty((len(self.b), len(self.inputs) + 1))
+            self._terms = np.empty((len(self.b), n_in + 1))
             self._terms[:, 0] = self.b
+            self._products = self._terms[:, 1:]
             self._sums = np.empty_like(self._terms)
-        if fitted and (len(self.W) != len(self.outputs) or any(len(w) != len(self.inputs) for w in self.W)):
-            raise ValueError(f"forecaster weights are {len(self.W)} x {len(self.W[0]) if self.W else 0}, the pipeline "
-                             f"needs {len(self.outputs)} horizons x {len(self.inputs)} inputs: retrain the model")
 
-    def step(self, k, *x):
+    def reset(self, k):
+        for h in self.history:
+            h.reset(k)
+
+    def step(self, k, *now):
+        i = 0
+        for h, (a, b, lags) in zip(self.history, self._views):
+            x = now[i:i + h.S]
+            i += h.S
+            self._x[a:b] = x
+            h.gather_into(k, x, lags)
         if self.W is None:
             return (0.0,) * len(self.outputs)
-        np.multiply(self._Wn, x, out=self._terms[:, 1:])
+        np.multiply(self._Wn, self._x, out=self._products)
         np.add.accumulate(self._terms, axis=1, out=self._sums)
         return self._sums[:, -1].tolist()
 
+    def inputs_block(self, rows, *X) -> list:
+        """The forecaster's inputs of a block, in `forecast_inputs` order: (m, n) arrays of each signal
+        now and of its lags (the history moves on by the block)."""
+        out, i = [], 0
+        for h in self.history:
+            x = X[i:i + h.S]
+            i += h.S
+            out += list(x) + list(h.block(rows, *x))
+        return out
+
     def block(self, rows, *X):
         """All horizons at once, input by input: acc_H = acc_H + w_Hi x_i in the order of `step`."""
+        design = self.inputs_block(rows, *X)
         if self.W is None:
             return tuple(np.zeros_like(X[0]) for _ in self.outputs)
         acc = np.empty((len(self.b),) + X[0].shape)
         acc[:] = self._b
-        for wi, xi in zip(self._Wcols, X):
+        for wi, xi in zip(self._Wcols, design):
             acc += wi * xi
         return tuple(acc)
 

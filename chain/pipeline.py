@@ -64,8 +64,7 @@ def build_stages(settings: PipelineSettings, K: int) -> list[Stage]:
                    ft.Slope(K, "h_hat", h["slope_lag"])]
     if s.forecast:
         fc = s.forecast
-        stages += [ft.Lags(K, sig, lags, s.sample_rate, prefix="fc_") for sig, lags in ft.forecast_lag_sets(fc)]
-        stages.append(ft.Forecast(K, ft.forecast_inputs(fc), fc["horizons"], s.forecaster))
+        stages.append(ft.Forecast(K, ft.forecast_lag_sets(fc), fc["horizons"], s.forecaster, s.sample_rate))
     need = set(s.feature_names)
     kept = []
     for st in reversed(stages):

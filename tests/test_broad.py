@@ -38,21 +38,44 @@ def test_ridge_recovers_a_linear_law_and_r2_of_a_perfect_forecast_is_one():
     assert broad.r2(Y[:, 0], Y[:, 0]) == 1.0 and broad.r2(Y[:, 0], np.full(len(Y), Y[:, 0].mean())) == 0.0
 
 
-def test_forecast_stage_is_the_weighted_sum_of_its_inputs():
-    """h = b + w . x on the forecaster's own inputs (a hand check of one sample), and the lags it
-    reads are the causal past: 0.2 .. 4 s."""
-    st = PipelineSettings.from_config(variant="forecast")
+@pytest.mark.parametrize("variant", ["forecast", "motion_forecast"])
+def test_forecast_stage_is_the_weighted_sum_of_its_inputs(variant):
+    """h = b + w . x, with x built here by plain index arithmetic from the signals fed in (each now, then
+    each lagged by round(lag x rate) samples, the first value before the stream has lasted that long):
+    the stage's own history (its Lags) reads the causal past, 0.2 .. 4 s for the drive's signals, in
+    the order of forecast_inputs; its block form and `inputs_block` agree with its steps."""
+    st = PipelineSettings.from_config(variant=variant)
     names = forecast_inputs(st.forecast)
-    (_, lags), = forecast_lag_sets(st.forecast)
-    assert lags[0] == pytest.approx(0.2) and lags[-1] == pytest.approx(4.0)
-    n = len(names)
-    w = np.linspace(-1, 1, n)
-    stage = Forecast(1, names, [0.0, 1.0], {"weights": [w.tolist(), (2 * w).tolist()], "bias": [0.5, -0.5]})
-    x = np.arange(n, dtype=float)
-    out = stage.step(0, *x.tolist())
-    assert out == pytest.approx((0.5 + w @ x, -0.5 + 2 * w @ x))
+    sets = forecast_lag_sets(st.forecast)
+    assert sets[0][1][0] == pytest.approx(0.2) and sets[0][1][-1] == pytest.approx(4.0)
+    assert len(sets) == (2 if variant == "motion_forecast" else 1)
+    n, rate = len(names), st.sample_rate
+    N = int(max(lags for _, ls in sets for lags in ls) * rate) + 1500     # past the longest lag
+    rng = np.random.default_rng(4)
+    w = rng.normal(size=(2, n))
+    fitted = {"weights": w.tolist(), "bias": [0.5, -0.5]}
+    stage = Forecast(1, sets, [0.0, 1.0], fitted, rate)
+    assert stage.input_names == names and stage.inputs == tuple(s for sig, _ in sets for s in sig)
+    sig = rng.normal(size=(len(stage.inputs), N))
+    got = np.array([stage.step(0, *sig[:, t].tolist()) for t in range(N)])
+    i = 0
+    cols = []
+    for signals, lags in sets:
+        x = sig[i:i + len(signals)]
+        i += len(signals)
+        cols += list(x)
+        for row in x:
+            for lag in lags:
+                s = int(round(lag * rate))
+                cols.append(np.concatenate([np.full(min(s, N), row[0]), row[:max(N - s, 0)]]))
+    X = np.array(cols)                                   # (inputs, N), forecast_inputs order
+    np.testing.assert_allclose(got, (w @ X).T + [0.5, -0.5], rtol=1e-12, atol=1e-12)
+    again = Forecast(1, sets, [0.0, 1.0], fitted, rate)
+    assert np.array_equal(np.array(again.block(np.zeros(1, np.int64), *sig[:, None, :]))[:, 0].T, got)
+    fresh = Forecast(1, sets, [0.0, 1.0], None, rate)
+    np.testing.assert_array_equal(np.array(fresh.inputs_block(np.zeros(1, np.int64), *sig[:, None, :]))[:, 0], X)
     with pytest.raises(ValueError, match="retrain"):
-        Forecast(1, names, [0.0, 1.0], {"weights": [w.tolist()], "bias": [0.5]})
+        Forecast(1, sets, [0.0, 1.0], {"weights": [w[0].tolist()], "bias": [0.5]}, rate)
     assert "Forecast" in [type(s).__name__ for s in build_stages(st, 1)]
 
 

@@ -84,13 +84,15 @@ def load_split(root: Path, split: str, settings):
 def forecast_design(root: Path, split: str, settings, row_rate: float = 5.0):
     """The forecaster's inputs (chain/features.py forecast_inputs) at rows from the warm-up on, and the
     true h/R at each horizon ahead of them (rows whose horizon runs past the stream's end are dropped);
-    plus the true h/R now (persistence). Replayed through the one pipeline, stream by stream."""
-    from ..chain.features import forecast_inputs
+    plus the true h/R now (persistence). Replayed through the one pipeline, stream by stream: its signals,
+    then the forecaster stage's own `inputs_block` (its lags), with no weights."""
+    from ..chain.features import Forecast, forecast_lag_sets
     from ..chain.pipeline import FeaturePipeline
     from ..plant_sim.dataset import read_condition
     from .data import dataset_manifest, stream_mru
     fc, rate = settings.forecast, settings.sample_rate
-    names = forecast_inputs(fc)
+    lag_sets = forecast_lag_sets(fc)
+    names = [s for sig, _ in lag_sets for s in sig]          # the forecaster's signals now
     step = max(1, int(round(rate / row_rate)))
     ahead = [int(round(h * rate)) for h in fc["horizons"]]
     X, Y, P = [], [], []
@@ -103,7 +105,10 @@ def forecast_design(root: Path, split: str, settings, row_rate: float = 5.0):
                                                        mru=stream_mru(cols, settings))
             h = np.asarray(cols["h_over_R"], float)
             keep = np.arange(int(np.ceil(settings.warmup_seconds * rate)), len(h) - max(ahead), step)
-            X.append(F[keep][:, len(settings.feature_names):])
+            now = F[:, len(settings.feature_names):]
+            design = Forecast(1, lag_sets, fc["horizons"], None, rate).inputs_block(np.zeros(1, np.int64),
+                                                                                     *[c[None, :] for c in now.T])
+            X.append(np.column_stack([col[0, keep] for col in design]))
             Y.append(np.column_stack([h[keep + a] for a in ahead]))
             P.append(h[keep])
     return np.concatenate(X), np.concatenate(Y), np.concatenate(P)

@@ -53,11 +53,41 @@ def one_sample(det, m: wire.Motor):
     return det.one((a, b, c), w, m.mode, m.mru[0] if m.mru is not None else NO_MRU)
 
 
-def handle_items(mons: list, items, failed) -> None:
+class StateOutbox:
+    """The monitor's state puts of one wake-up, sent back to back at its end (`handle_items`). The first
+    put after the sender has been idle took ~200 us of wall time on this VM, the 39 after it ~3-6 us each
+    (40 telemetry puts every 10 ms to a subscriber process; docs/results.md), while one put per thruster
+    message between the blocks' arithmetic could pay that each time. At 40 x 10 it gave a p99 of 32 /
+    39 ms (block / poll, median of 5 runs) against 54 / 42 without. Commands are not deferred
+    (monitor/thruster.py sends them at once)."""
+
+    def __init__(self):
+        self.pending: list = []
+
+    def publisher(self, k: int, put):
+        """publish_state of thruster k (its Monitor): the payload waits for `flush`."""
+        pending = self.pending
+        return lambda payload: pending.append((k, put, payload))
+
+    def flush(self, mons: list, failed) -> None:
+        """Every waiting put, in order; its time to its thruster's "publish" stage."""
+        perf = time.perf_counter_ns
+        for k, put, payload in self.pending:
+            t = perf()
+            try:
+                put(payload)
+            except Exception as e:
+                failed([k], e)
+            mons[k].stage_ns["publish"] += perf() - t
+        self.pending.clear()
+
+
+def handle_items(mons: list, items, failed, outbox: StateOutbox | None = None) -> None:
     """What one wake-up brought, every thruster's, as (kind 0 motor / 1 truth, thruster, payload):
     motor messages checked in arrival order and their samples run as one block per pass (a thruster's
     next message starts the next pass: its filters must see its messages in order), then the truth
-    messages. failed(thrusters, exception) counts and logs what raised; the others go on."""
+    messages, then the states the pass made (outbox). failed(thrusters, exception) counts and logs what
+    raised; the others go on."""
     batch: dict = {}        # thruster -> accepted Motor of this pass
     truths = []
 
@@ -93,6 +123,8 @@ def handle_items(mons: list, items, failed) -> None:
             mons[k].on_truth(payload)
         except Exception as e:
             failed([k], e)
+    if outbox is not None:
+        outbox.flush(mons, failed)
 
 
 class CallbackInbox:

@@ -38,7 +38,7 @@ from ..core.realtime import rss_mb
 from ..core.series import Histogram
 from .chains import Prepared, chain_text
 from .heartbeat import Heartbeat
-from .inbox import handle_items, open_inbox
+from .inbox import StateOutbox, handle_items, open_inbox
 from .live_summary import human_summary, make_recorder, recording_properties, status_line, summaries_of
 from .stream_guard import BAD, FloodBudget  # noqa: F401 - BAD and ring_write: imported from here by tests
 from .thruster import Monitor, ring_write  # noqa: F401
@@ -90,6 +90,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
     rec = make_recorder(a, float(mcfg["recording_segment"]), [f"{a.vessel}/{n}" for n in names], rec_name)
     ignored = {"unserved": 0, "over_capacity": 0}
     flood = FloodBudget(mcfg)      # a flood of foreign stream ids is bounded before decoding (monitor/stream_guard.py)
+    outbox = StateOutbox()         # the states of one pass, put back to back at its end (monitor/inbox.py)
 
     def add_thruster(name: str) -> int:
         """Serve one more thruster: its Monitor (row k of the bank), publishers and liveliness token."""
@@ -99,7 +100,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
                       sid=sid, name=name, trigger=trigger, log_every=log_every, bank=bank, row=k,
                       chains=chains if auto else None)
         mon.publish_cmd = net.publisher(session, keys["cmd"], "control").put
-        mon.publish_state = net.publisher(session, keys["state"], "telemetry").put
+        mon.publish_state = outbox.publisher(k, net.publisher(session, keys["state"], "telemetry").put)
         mon.flood, mon.flood_key = flood, keys["motor"]
         if rec is not None:
             if k == 0:
@@ -246,7 +247,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
                 items = [item]
                 while len(items) < gather and (item := inbox.get_nowait()) is not None:
                     items.append(item)
-                handle_items(mons, route(items), failed)
+                handle_items(mons, route(items), failed, outbox)
             while plant_gone:
                 name, came, psid = plant_gone.popleft()
                 key = wire.key(a.prefix, a.vessel, name, "motor")
@@ -294,7 +295,7 @@ def run(a, prep: Prepared | None = None, report=None) -> dict:
         items = []
         while (item := inbox.get_nowait()) is not None:  # drain what already arrived
             items.append(item)
-        handle_items(mons, route(items), failed)
+        handle_items(mons, route(items), failed, outbox)
     finally:
         heartbeat.stop()
         for m in mons:

@@ -146,8 +146,9 @@ def run_pair(rate, thrusters, duration, model, receive="block", recording=None, 
 def run_floor(model, thrusters, batch, repeat=3) -> dict | None:
     """The arithmetic floor of a run's shape, measured in this bench run: the monitor's own features,
     classifier and strategy (the configured default, the one the bench's monitor runs) on K real plant
-    streams in blocks of `batch` (propvent.bench_classifier.floor, no Zenoh, no decoding), in a helper
-    process on the monitor's core. us per sample per stage and "total"; None if the helper failed."""
+    streams in blocks of `batch` (propvent.bench_classifier.floor, no Zenoh, no decoding; one thruster in
+    batches of 1 on the per-sample path, as the monitor runs it), in a helper process on the monitor's
+    core. us per sample per stage and "total"; None if the helper failed."""
     work = Path(tempfile.mkdtemp(prefix="propvent-bench-"))
     strategy = config.load("strategy.toml")["switching"]["default"]
     try:
@@ -411,8 +412,10 @@ if __name__ == "__main__":  # helper processes of the echo baseline
         _source(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
     elif role == "floor":
         from propvent.bench_classifier import floor
-        config.write_json(sys.argv[7], {"floor": floor(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]),
-                                                       repeat=int(sys.argv[5]), strategy=sys.argv[6])})
+        K, n = int(sys.argv[3]), int(sys.argv[4])
+        # a lone thruster's one-sample messages take the per-sample path in the monitor (monitor/inbox.py)
+        config.write_json(sys.argv[7], {"floor": floor(sys.argv[2], K, n, repeat=int(sys.argv[5]), strategy=sys.argv[6],
+                                                       per_sample=K == 1 and n == 1)})
     elif role == "probe":
         _probe(sys.argv[2], float(sys.argv[3]), float(sys.argv[4]), sys.argv[5])
     else:

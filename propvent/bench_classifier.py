@@ -169,7 +169,8 @@ def rows_vs_block(model: str, gap_s: float, blocks=(1, 10, 40, 400), rows_total:
 
 def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0, settings=None):
     """K real plant streams (the 32 conditions, repeated), their features (with `settings`: a model's
-    pipeline settings; default: the configured ones), and raw samples."""
+    pipeline settings; default: the configured ones), and raw samples, the MRU's channels included (an
+    MRU model's features read them)."""
     from propvent.chain.pipeline import PipelineBank
     from propvent.plant_sim.plant import Plant
     from propvent.core import conditions, config
@@ -177,8 +178,9 @@ def _plant_features(K: int, samples: int, warmup: int = 500, seed: int = 0, sett
     plant = Plant(config.plant_params(), [conds[k % len(conds)] for k in range(K)], "regular", seed, 1000.0)
     out = plant.step(warmup + samples)
     i_abc, speed, mode = out["i_abc"], out["speed_rpm"], out["mode"].astype(float)
-    feats = PipelineBank(settings, K=K).update_block(i_abc, speed, mode)
-    return feats[:, warmup:], i_abc, speed, mode, out["t_sim"], warmup
+    mru = np.stack([out["acc_z_stern"], out["pitch_rate"]], axis=2)        # (K, N, 2)
+    feats = PipelineBank(settings, K=K).update_block(i_abc, speed, mode, mru=mru)
+    return feats[:, warmup:], i_abc, speed, mode, mru, out["t_sim"], warmup
 
 
 def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sample: bool = False,
@@ -199,7 +201,7 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     # untimed: the pipeline's warm-up (its windows and the strategy's no-decision time) and 0.5 s more, so
     # the timed samples are decided (a floor timed inside the warm-up has no strategy in it)
     lead = int(np.ceil(settings.warmup_seconds * settings.sample_rate)) + 500
-    _, i_abc, speed, mode, t_sim, warmup = _plant_features(K, samples, warmup=lead, settings=settings)
+    _, i_abc, speed, mode, mru, t_sim, warmup = _plant_features(K, samples, warmup=lead, settings=settings)
     trigger = None
     if strategy == "horizon":
         trig, thr, _ = check_trigger(shipped_name("horizon", settings.variant), settings)
@@ -211,7 +213,7 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
     clock = time.perf_counter_ns
     ts = t_sim[0].tolist()
     if per_sample:
-        ia, sp, md = i_abc.tolist(), speed.tolist(), mode.tolist()
+        ia, sp, md, mr = i_abc.tolist(), speed.tolist(), mode.tolist(), mru.tolist()
     cpu0 = None          # this thread's CPU time from the first timed block (a loaded machine's preemption
                          # inflates the wall-clock stages, not this)
     gc_was_enabled = gc.isenabled()
@@ -226,10 +228,10 @@ def blocks(model: str, K: int, n: int, gap_s: float, samples: int = 2000, per_sa
             if per_sample:
                 for j in range(a, a + n):
                     for k, d in enumerate(dets):
-                        FS, _, PS = d.one(ia[k][j], sp[k][j], md[k][j])
+                        FS, _, PS = d.one(ia[k][j], sp[k][j], md[k][j], mr[k][j])
                         d.decide([ts[j]], FS, PS)
             else:
-                step_block(dets, ts[a:a + n], i_abc[:, a:a + n], speed[:, a:a + n], mode[:, a:a + n])
+                step_block(dets, ts[a:a + n], i_abc[:, a:a + n], speed[:, a:a + n], mode[:, a:a + n], mru[:, a:a + n])
             t3 = clock()
             if timed:
                 df, dc = stage["features"] - f0, stage["classifier"] - c0

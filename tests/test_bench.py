@@ -1,7 +1,9 @@
 """`propvent bench` end to end, briefly: real processes over real Zenoh; no timing asserts (docs/sources.md)."""
 import json
+import subprocess
+import sys
 
-from conftest import run_propvent
+from conftest import ROOT, run_propvent
 
 
 def test_bench_writes_its_tables(small_model, tmp_path):
@@ -31,3 +33,12 @@ def test_bench_writes_its_tables(small_model, tmp_path):
     # the latency CDF (issue 12), drawn from the monitor's histogram of every run
     assert all(sum(run["latency_bins_us"]["counts"]) == run["samples_received"] for run in res["runs"])
     assert (out / "latency_cdf.png").stat().st_size > 10_000
+
+
+def test_bench_put_times_first_and_later_puts_over_real_zenoh():
+    """`python -m propvent.bench_put`, briefly: a real subscriber process receives every state put."""
+    r = subprocess.run([sys.executable, "-m", "propvent.bench_put", "--keys", "3", "--rounds", "20"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "first of a round" in r.stdout and "the others" in r.stdout
+    assert "the subscriber received 60 of 60" in r.stdout

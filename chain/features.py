@@ -366,12 +366,7 @@ class Forecast(Stage):
         self.history = [Lags(K, sig, lags, rate, prefix="fc_") for sig, lags in lag_sets]
         self.input_names = [n for h in self.history for n in list(h.inputs) + list(h.outputs)]
         n_in = len(self.input_names)
-        # the step form's input vector: per lag set its signals now, then their lags (forecast_inputs order)
-        self._x = np.empty(n_in)
-        self._views, at = [], 0
-        for h in self.history:
-            self._views.append((at, at + h.S, self._x[at + h.S:at + h.S + len(h.outputs)]))
-            at += h.S + len(h.outputs)
+        self._x = np.empty(n_in)   # the step form's input vector: per lag set its signals now, then their lags
         self.W = [list(map(float, w)) for w in fitted["weights"]] if fitted else None
         self.b = [float(x) for x in fitted["bias"]] if fitted else None
         if fitted and (len(self.W) != len(self.outputs) or any(len(w) != n_in for w in self.W)):
@@ -386,8 +381,27 @@ class Forecast(Stage):
             self._Wn = np.array(self.W)
             self._terms = np.empty((len(self.b), n_in + 1))
             self._terms[:, 0] = self.b
-            self._products = self._terms[:, 1:]
             self._sums = np.empty_like(self._terms)
+        self._bind()
+
+    def _bind(self):
+        """The views into the step form's buffers: where each lag set's lags go in the input vector, and
+        the products' columns of the terms. A copy or a pickle would turn a view into an array of its
+        own, so they are not kept in either (__getstate__) but made again."""
+        self._views, at = [], 0
+        for h in self.history:
+            self._views.append((at, at + h.S, self._x[at + h.S:at + h.S + len(h.outputs)]))
+            at += h.S + len(h.outputs)
+        self._products = self._terms[:, 1:] if self.W is not None else None
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        del d["_views"], d["_products"]
+        return d
+
+    def __setstate__(self, d):
+        self.__dict__.update(d)
+        self._bind()
 
     def reset(self, k):
         for h in self.history:

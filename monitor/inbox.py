@@ -58,9 +58,8 @@ class StateOutbox:
     put after the sender has been idle takes ~180 us of wall time on this VM, the 39 after it ~2 us each
     (p50s; 40 telemetry puts every 10 ms to a subscriber process: `python -m propvent.bench_put`,
     reports/bench_put.txt), while one put per thruster message between the blocks' arithmetic could pay
-    the first put's cost each time. At 40 x 10 it gave a p99 of 32 /
-    39 ms (block / poll, median of 5 runs) against 54 / 42 without. Commands are not deferred
-    (monitor/thruster.py sends them at once)."""
+    the first put's cost each time. At 40 x 10 it gave a p99 of 32 / 39 ms (block / poll, median of 5
+    runs) against 54 / 42 without. Commands are not deferred (monitor/thruster.py sends them at once)."""
 
     def __init__(self):
         self.pending: list = []

@@ -396,3 +396,26 @@ def test_stages_must_fit_the_bank():
     s = PipelineSettings.from_config()
     with pytest.raises(ValueError, match="K=3"):
         PipelineBank(s, 2, build_stages(s, 3))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_a_copied_or_pickled_bank_goes_on_as_the_original(streams, variant):
+    """A bank copied (copy.deepcopy) or pickled mid-stream continues bit for bit as the original, per sample
+    and in blocks: no stage keeps a view of its own buffers that a copy would cut loose."""
+    import copy
+    import pickle
+    i_abc, speed, mode, acc = streams
+    st = variant_settings(variant)
+    K, N, _ = i_abc.shape
+    half = N // 2
+    bank = PipelineBank(st, K=K)
+    bank.update_block(i_abc[:, :half], speed[:, :half], mode[:, :half], mru=acc[:, :half])
+    copies = [bank, copy.deepcopy(bank), pickle.loads(pickle.dumps(bank))]
+    outs = []
+    for b in copies:
+        steps = [b.update(k, i_abc[k, half + j].tolist(), float(speed[k, half + j]), str(mode[k, half + j]),
+                          acc[k, half + j].tolist()) for j in range(50) for k in range(K)]
+        rest = b.update_block(i_abc[:, half + 50:], speed[:, half + 50:], mode[:, half + 50:], mru=acc[:, half + 50:])
+        outs.append((np.array(steps), rest))
+    for steps, rest in outs[1:]:
+        assert np.array_equal(steps, outs[0][0]) and np.array_equal(rest, outs[0][1])

@@ -124,14 +124,15 @@ def bench(rounds: int, depth: int, calls: int, gap_s: float = 0.0) -> list[tuple
     return out
 
 
-def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000) -> dict:
-    """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying; the
-    pipeline's warm-up (and 0.5 s) runs untimed first, so the timed samples are decided."""
+def monitor_path(model: str, backend: str, gap_s: float, n: int = 5000, warmup: int | None = None) -> dict:
+    """Per-stage us per sample of Monitor.process on synthetic samples, with `backend` classifying; `warmup`
+    samples run untimed first (default: the pipeline's warm-up and 0.5 s, so the timed samples are decided)."""
     from propvent.monitor.thruster import Monitor
     from propvent.core import wire
 
     mon = Monitor(model, "predict", publish_state=lambda b: None, publish_cmd=lambda b: None)
-    warmup = int(np.ceil(mon.settings.warmup_seconds * 1000)) + 500
+    if warmup is None:
+        warmup = int(np.ceil(mon.settings.warmup_seconds * 1000)) + 500
     mon.classifier = Classifier(mon.classifier._booster, backend=backend)
     rng = np.random.default_rng(0)
     mru = mon.needs_mru            # an MRU model's stream carries the motion channels (else it is refused)

@@ -367,20 +367,20 @@ class Forecast(Stage):
         self.input_names = [n for h in self.history for n in list(h.inputs) + list(h.outputs)]
         n_in = len(self.input_names)
         self._x = np.empty(n_in)   # the step form's input vector: per lag set its signals now, then their lags
-        self.W = [list(map(float, w)) for w in fitted["weights"]] if fitted else None
-        self.b = [float(x) for x in fitted["bias"]] if fitted else None
-        if fitted and (len(self.W) != len(self.outputs) or any(len(w) != n_in for w in self.W)):
-            raise ValueError(f"forecaster weights are {len(self.W)} x {len(self.W[0]) if self.W else 0}, the pipeline "
+        W = [list(map(float, w)) for w in fitted["weights"]] if fitted else None
+        if fitted and (len(W) != len(self.outputs) or any(len(w) != n_in for w in W)):
+            raise ValueError(f"forecaster weights are {len(W)} x {len(W[0]) if W else 0}, the pipeline "
                              f"needs {len(self.outputs)} horizons x {n_in} inputs: retrain the model")
+        self.W = np.array(W) if fitted else None        # (horizons, inputs)
         if fitted:                   # per input (H, 1, 1), and the bias, for the block form
-            self._Wcols = list(np.array(self.W).T[:, :, None, None])
-            self._b = np.array(self.b)[:, None, None]
+            b = np.array(fitted["bias"], float)
+            self._Wcols = list(self.W.T[:, :, None, None])
+            self._b = b[:, None, None]
             # the step form: row H is [b_H, w_H1 x_1, w_H2 x_2, ...] and its running sum (np.add.accumulate
             # adds strictly left to right: each partial sum is an output), so the last column is the sum of
             # `block` bit for bit; buffers of this stage, which, like the bank, one thread runs
-            self._Wn = np.array(self.W)
-            self._terms = np.empty((len(self.b), n_in + 1))
-            self._terms[:, 0] = self.b
+            self._terms = np.empty((len(b), n_in + 1))
+            self._terms[:, 0] = b
             self._sums = np.empty_like(self._terms)
         self._bind()
 
@@ -416,7 +416,7 @@ class Forecast(Stage):
             h.gather_into(k, x, lags)
         if self.W is None:
             return (0.0,) * len(self.outputs)
-        np.multiply(self._Wn, self._x, out=self._products)
+        np.multiply(self.W, self._x, out=self._products)
         np.add.accumulate(self._terms, axis=1, out=self._sums)
         return self._sums[:, -1].tolist()
 
@@ -435,7 +435,7 @@ class Forecast(Stage):
         design = self.inputs_block(rows, *X)
         if self.W is None:
             return tuple(np.zeros_like(X[0]) for _ in self.outputs)
-        acc = np.empty((len(self.b),) + X[0].shape)
+        acc = np.empty((len(self._b),) + X[0].shape)
         acc[:] = self._b
         for wi, xi in zip(self._Wcols, design):
             acc += wi * xi

@@ -4,7 +4,9 @@ design is filterpy's.
 
 Kinds of equality (issue 17): every comparison here is between drivers of the same code in one
 process on one machine, so bit for bit is right; nothing here is compared with a file written elsewhere."""
+import copy
 import dataclasses
+import pickle
 
 import numpy as np
 import pytest
@@ -402,8 +404,6 @@ def test_stages_must_fit_the_bank():
 def test_a_copied_or_pickled_bank_goes_on_as_the_original(streams, variant):
     """A bank copied (copy.deepcopy) or pickled mid-stream continues bit for bit as the original, per sample
     and in blocks: no stage keeps a view of its own buffers that a copy would cut loose."""
-    import copy
-    import pickle
     i_abc, speed, mode, acc = streams
     st = variant_settings(variant)
     K, N, _ = i_abc.shape
